@@ -1,0 +1,247 @@
+"""Checks that graded notebook cells call by name: ``check("lab01.rollout", rollout)``.
+
+A check is a plain function registered under a name. It takes the student's callables and a
+``seed`` for the data it draws, runs them on cases it builds itself, and returns a
+:class:`Verdict`: pass, or a message that says what is wrong and where, in words a student can
+act on. Checks do no I/O and keep no state, so the same function serves three callers:
+
+* the student's notebook, through :func:`check`, which prints the verdict and raises
+  :class:`CheckError` on failure so nbgrader marks the cell as failed;
+* the grader, which calls :func:`run_check` from its own process;
+* the project's tests, which run every check against the reference for many seeds and
+  against a catalogue of known-wrong implementations (``tests/mutants``).
+
+Visible checks live in this package (``rlcourse.checks.lab01`` ...). Hidden checks live in
+``autograder/hidden_checks/labNN.py``, outside the installed package; ``hidden=True`` loads
+them from there.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+import sys
+import traceback
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+__all__ = [
+    "CheckError",
+    "CheckFailure",
+    "Verdict",
+    "call",
+    "check",
+    "fail",
+    "register",
+    "run_check",
+]
+
+_VISIBLE: dict[str, Callable[..., int]] = {}
+_HIDDEN: dict[str, Callable[..., int]] = {}
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The outcome of one check.
+
+    Attributes:
+        name: the check's name, for example ``"lab01.rollout"``.
+        passed: whether every case passed.
+        message: on failure, what is wrong and what to do; on success, a short summary.
+        n_cases: how many cases ran before the verdict.
+        hidden: whether this was a hidden check.
+    """
+
+    name: str
+    passed: bool
+    message: str
+    n_cases: int = 0
+    hidden: bool = False
+
+
+class CheckFailure(Exception):
+    """Raised inside a check to fail it with a message meant for the student."""
+
+
+class CheckError(AssertionError):
+    """Raised by :func:`check` in a notebook when a check fails.
+
+    IPython shows only the message, not the check's internals, through
+    ``_render_traceback_``.
+    """
+
+    def _render_traceback_(self) -> list[str]:
+        return [f"\x1b[31mCheckError\x1b[0m: {self}"]
+
+
+def fail(message: str) -> None:
+    """Fail the running check with ``message``."""
+    raise CheckFailure(message)
+
+
+def register(name: str, *, hidden: bool = False) -> Callable[[Callable[..., int]], Callable[..., int]]:
+    """Register a check function under ``name``.
+
+    The function takes the student's callables and a keyword ``seed``; it returns the number
+    of cases it ran, and calls :func:`fail` (or raises :class:`CheckFailure`) on the first
+    wrong one.
+    """
+
+    def decorator(fn: Callable[..., int]) -> Callable[..., int]:
+        table = _HIDDEN if hidden else _VISIBLE
+        table[name] = fn
+        fn.check_name = name  # type: ignore[attr-defined]
+        return fn
+
+    return decorator
+
+
+def _short_traceback(exc: BaseException) -> str:
+    """The frames of a student's exception that are not in this package, newest last."""
+    here = str(Path(__file__).resolve().parent)
+    frames = [f for f in traceback.extract_tb(exc.__traceback__) if not f.filename.startswith(here)]
+    if not frames:
+        return ""
+    last = frames[-1]
+    where = "your notebook cell" if last.filename.startswith("<") or "ipykernel" in last.filename \
+        else os.path.basename(last.filename)
+    code = f": `{last.line.strip()}`" if last.line else ""
+    return f" (in {where}, line {last.lineno}{code})"
+
+
+def call(fn: Callable, *args, describe: str, **kwargs):
+    """Call a student's function; turn any exception into a failure that names the call.
+
+    Args:
+        fn: the student's function.
+        *args: positional arguments.
+        describe: how to show the call in a message, for example
+            ``"rollout(env, policy, max_steps=50, seed=3)"``.
+        **kwargs: keyword arguments.
+    """
+    try:
+        return fn(*args, **kwargs)
+    except CheckFailure:
+        raise
+    except NotImplementedError:
+        raise CheckFailure(
+            f"{describe} raised NotImplementedError: the exercise is not done yet. "
+            "Replace `raise NotImplementedError()` with your code, run that cell, then this one."
+        ) from None
+    except Exception as exc:  # the student's code failed: say how and where
+        raise CheckFailure(
+            f"{describe} raised {type(exc).__name__}: {exc}{_short_traceback(exc)}"
+        ) from None
+
+
+def _lab_of(name: str) -> str:
+    lab = name.split(".", 1)[0]
+    if not lab or "." not in name:
+        raise ValueError(f"check names look like 'lab01.rollout', got {name!r}")
+    return lab
+
+
+def hidden_checks_dir() -> Path | None:
+    """Where ``autograder/hidden_checks`` is, or None when it is not available here.
+
+    Looked up in order: ``$RLCOURSE_HIDDEN_CHECKS``; ``autograder/hidden_checks`` in the
+    working directory or any folder above it; the same folder beside this source tree.
+    """
+    env = os.environ.get("RLCOURSE_HIDDEN_CHECKS")
+    if env:
+        path = Path(env)
+        return path if path.is_dir() else None
+    cwd = Path.cwd().resolve()
+    for folder in (cwd, *cwd.parents):
+        candidate = folder / "autograder" / "hidden_checks"
+        if candidate.is_dir():
+            return candidate
+    candidate = Path(__file__).resolve().parents[3] / "autograder" / "hidden_checks"
+    return candidate if candidate.is_dir() else None
+
+
+def _load(name: str, hidden: bool) -> Callable[..., int]:
+    lab = _lab_of(name)
+    if hidden:
+        if name not in _HIDDEN:
+            folder = hidden_checks_dir()
+            path = folder / f"{lab}.py" if folder else None
+            if path is None or not path.is_file():
+                raise LookupError(
+                    f"the hidden checks for {lab} are not available here; they run when the "
+                    "course is graded (set RLCOURSE_HIDDEN_CHECKS to their folder to run them)"
+                )
+            module_name = f"_rlcourse_hidden_{lab}"
+            spec = importlib.util.spec_from_file_location(module_name, path)
+            module = importlib.util.module_from_spec(spec)
+            sys.modules[module_name] = module
+            spec.loader.exec_module(module)
+        table = _HIDDEN
+    else:
+        if name not in _VISIBLE:
+            try:
+                importlib.import_module(f"rlcourse.checks.{lab}")
+            except ModuleNotFoundError as exc:
+                raise LookupError(f"there are no checks for {lab!r} (looking for {name!r})") from exc
+        table = _VISIBLE
+    if name not in table:
+        known = ", ".join(sorted(k for k in table if k.startswith(lab + "."))) or "none"
+        kind = "hidden" if hidden else "visible"
+        raise LookupError(f"no {kind} check named {name!r}; {lab} has: {known}")
+    return table[name]
+
+
+def names(lab: str, *, hidden: bool = False) -> list[str]:
+    """The names of the registered checks of ``lab`` (visible, or hidden)."""
+    _load_all(lab, hidden)
+    table = _HIDDEN if hidden else _VISIBLE
+    return sorted(k for k in table if k.startswith(lab + "."))
+
+
+def _load_all(lab: str, hidden: bool) -> None:
+    try:
+        _load(f"{lab}.__none__", hidden)
+    except LookupError:
+        pass
+
+
+def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> Verdict:
+    """Run the check ``name`` on the student's callables and return its verdict.
+
+    Never raises for a wrong answer: the verdict carries the message. It raises
+    ``LookupError`` only when no such check exists.
+    """
+    check_fn = _load(name, hidden)
+    try:
+        n_cases = check_fn(*fns, seed=seed)
+    except CheckFailure as failure:
+        return Verdict(name, False, str(failure), 0, hidden)
+    except Exception as exc:  # a failure the check did not foresee: still a verdict
+        return Verdict(
+            name,
+            False,
+            f"the check could not finish: {type(exc).__name__}: {exc}{_short_traceback(exc)}",
+            0,
+            hidden,
+        )
+    n_cases = int(n_cases or 0)
+    return Verdict(name, True, f"{n_cases} cases passed", n_cases, hidden)
+
+
+def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> Verdict:
+    """Run a check from a notebook cell: print the verdict, raise :class:`CheckError` if wrong.
+
+    Args:
+        name: the check's name, ``"labNN.exercise"``.
+        *fns: the student's functions or classes the check needs, in the order it names them.
+        seed: seed for the cases the check draws.
+        hidden: run the hidden check of that name (grading only).
+    """
+    verdict = run_check(name, *fns, seed=seed, hidden=hidden)
+    label = f"{name} (hidden)" if hidden else name
+    if verdict.passed:
+        print(f"\u2714 {label}: {verdict.message}")
+        return verdict
+    raise CheckError(f"{label}: {verdict.message}")

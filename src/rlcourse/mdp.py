@@ -1,0 +1,216 @@
+"""Finite MDPs as dense arrays, built from gymnasium's toy-text envs or drawn at random.
+
+A :class:`TabularMDP` holds the whole model of a finite, discounted MDP (lecture 01):
+
+* ``P[s, a, s']``: the probability of landing in ``s'`` after taking ``a`` in ``s``.
+  Each ``P[s, a]`` sums to 1.
+* ``R[s, a, s']``: the reward received on that transition, in the env's reward units.
+* ``gamma``: the discount, in ``[0, 1]``.
+* ``terminal[s]``: ``True`` where the episode ends on arrival. A terminal state absorbs: by
+  convention its rows of ``P`` point back to itself with zero reward, so every backup leaves
+  its value at 0 whatever the arrays say.
+* ``initial[s]``: the initial-state distribution mu (S 18:21 calls it the start distribution).
+
+Later labs (05, 06) run Bellman backups on these arrays, vectorized with numpy.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+__all__ = ["TabularMDP"]
+
+
+def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
+    array = np.asarray(value, dtype=np.float64)
+    if array.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {array.shape}")
+    return array
+
+
+@dataclass(frozen=True)
+class TabularMDP:
+    """A finite MDP ``(S, A, P, R, gamma, mu)`` with terminal states.
+
+    Args:
+        P: ``(n_states, n_actions, n_states)`` transition probabilities ``P[s, a, s']``.
+        R: ``(n_states, n_actions, n_states)`` rewards ``R[s, a, s']``.
+        gamma: discount factor in ``[0, 1]``.
+        terminal: ``(n_states,)`` bool, ``True`` for states where the episode ends.
+        initial: ``(n_states,)`` start distribution mu; uniform over non-terminal states if
+            omitted.
+        name: a label for plots and messages.
+
+    Raises:
+        ValueError: if shapes disagree, a row of ``P`` is not a distribution, or ``gamma`` is
+            outside ``[0, 1]``.
+    """
+
+    P: np.ndarray
+    R: np.ndarray
+    gamma: float
+    terminal: np.ndarray
+    initial: np.ndarray = field(default=None)  # type: ignore[assignment]
+    name: str = "mdp"
+
+    def __post_init__(self) -> None:
+        P = _as_float_array("P", self.P, 3)
+        R = _as_float_array("R", self.R, 3)
+        n_states, n_actions, n_next = P.shape
+        if n_next != n_states:
+            raise ValueError(
+                f"P must have shape (n_states, n_actions, n_states), got {P.shape}: "
+                f"the last axis ({n_next}) must equal the first ({n_states})"
+            )
+        if R.shape != P.shape:
+            raise ValueError(f"R must have the same shape as P {P.shape}, got {R.shape}")
+        if (P < 0).any() or not np.allclose(P.sum(axis=2), 1.0, atol=1e-8):
+            bad = np.argwhere(~np.isclose(P.sum(axis=2), 1.0, atol=1e-8))
+            where = f" (first bad row: P[{bad[0][0]}, {bad[0][1]}])" if len(bad) else ""
+            raise ValueError(f"every P[s, a] must be a probability distribution over s'{where}")
+        if not 0.0 <= float(self.gamma) <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {self.gamma}")
+        terminal = np.asarray(self.terminal, dtype=bool)
+        if terminal.shape != (n_states,):
+            raise ValueError(f"terminal must have shape ({n_states},), got {terminal.shape}")
+        # Terminal states absorb with zero reward, whatever the source arrays held.
+        P = P.copy()
+        R = R.copy()
+        P[terminal] = 0.0
+        for s in np.flatnonzero(terminal):
+            P[s, :, s] = 1.0
+        R[terminal] = 0.0
+        if self.initial is None:
+            initial = (~terminal).astype(np.float64)
+            initial = initial / initial.sum() if initial.sum() > 0 else np.full(n_states, 1 / n_states)
+        else:
+            initial = _as_float_array("initial", self.initial, 1)
+            if initial.shape != (n_states,) or not np.isclose(initial.sum(), 1.0):
+                raise ValueError(
+                    f"initial must be a distribution of shape ({n_states},), got shape "
+                    f"{initial.shape} summing to {initial.sum():.4g}"
+                )
+        for name, value in (("P", P), ("R", R), ("terminal", terminal), ("initial", initial)):
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "gamma", float(self.gamma))
+
+    @property
+    def n_states(self) -> int:
+        """Number of states ``|S|``."""
+        return self.P.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions ``|A|``."""
+        return self.P.shape[1]
+
+    def expected_reward(self) -> np.ndarray:
+        """``r[s, a] = sum_s' P[s, a, s'] R[s, a, s']``, shape ``(n_states, n_actions)``."""
+        return np.einsum("ijk,ijk->ij", self.P, self.R)
+
+    def with_gamma(self, gamma: float) -> TabularMDP:
+        """The same MDP with another discount."""
+        return TabularMDP(self.P, self.R, gamma, self.terminal, self.initial, self.name)
+
+    @classmethod
+    def from_gym(cls, env: object, gamma: float = 0.99) -> TabularMDP:
+        """Read the model of a gymnasium toy-text env (FrozenLake, CliffWalking, Taxi).
+
+        These envs expose ``env.unwrapped.P[s][a]`` as a list of
+        ``(probability, next_state, reward, terminated)`` tuples. A state is terminal when
+        every transition into it is marked ``terminated``; the start distribution comes from
+        ``env.unwrapped.initial_state_distrib``.
+
+        Args:
+            env: a gymnasium env, wrapped or not, with discrete observation and action spaces.
+            gamma: discount factor.
+
+        Raises:
+            TypeError: if the env has no tabular model ``P``.
+        """
+        import gymnasium as gym
+
+        base = getattr(env, "unwrapped", env)
+        model = getattr(base, "P", None)
+        if not isinstance(model, dict):
+            raise TypeError(
+                f"env must expose a tabular model env.unwrapped.P (FrozenLake, CliffWalking, "
+                f"Taxi do), got {type(base).__name__} without one"
+            )
+        obs_space = getattr(env, "observation_space", None)
+        act_space = getattr(env, "action_space", None)
+        if not isinstance(obs_space, gym.spaces.Discrete) or not isinstance(
+            act_space, gym.spaces.Discrete
+        ):
+            raise TypeError(
+                "env must have Discrete observation and action spaces, got "
+                f"{obs_space!r} and {act_space!r}"
+            )
+        n_states, n_actions = int(obs_space.n), int(act_space.n)
+        P = np.zeros((n_states, n_actions, n_states))
+        R = np.zeros((n_states, n_actions, n_states))
+        into_terminal = np.zeros(n_states, dtype=bool)
+        into_nonterminal = np.zeros(n_states, dtype=bool)
+        for s in range(n_states):
+            for a in range(n_actions):
+                for prob, next_state, reward, terminated in model[s][a]:
+                    P[s, a, next_state] += prob
+                    # Several outcomes may share s'; keep the probability-weighted reward.
+                    R[s, a, next_state] += prob * reward
+                    if prob > 0:
+                        if terminated:
+                            into_terminal[next_state] = True
+                        else:
+                            into_nonterminal[next_state] = True
+        with np.errstate(invalid="ignore", divide="ignore"):
+            R = np.where(P > 0, R / np.where(P > 0, P, 1.0), 0.0)
+        terminal = into_terminal & ~into_nonterminal
+        initial = getattr(base, "initial_state_distrib", None)
+        if initial is not None:
+            initial = np.asarray(initial, dtype=np.float64)
+            initial = initial / initial.sum()
+        spec = getattr(env, "spec", None)
+        name = spec.id if spec is not None else type(base).__name__
+        return cls(P, R, gamma, terminal, initial, name)
+
+    @classmethod
+    def random(
+        cls,
+        n_states: int,
+        n_actions: int,
+        gamma: float = 0.9,
+        seed: int = 0,
+        n_terminal: int = 0,
+        branching: int | None = None,
+    ) -> TabularMDP:
+        """A random MDP, the same for the same seed.
+
+        Args:
+            n_states: number of states (>= 1).
+            n_actions: number of actions (>= 1).
+            gamma: discount factor.
+            seed: seed for numpy's ``default_rng``.
+            n_terminal: how many of the last states are terminal.
+            branching: if given, each ``(s, a)`` reaches at most this many next states.
+        """
+        for arg, value in (("n_states", n_states), ("n_actions", n_actions)):
+            if not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{arg} must be a positive integer, got {value!r}")
+        if not 0 <= n_terminal < n_states:
+            raise ValueError(f"n_terminal must lie in [0, n_states), got {n_terminal}")
+        rng = np.random.default_rng(seed)
+        P = rng.random((n_states, n_actions, n_states))
+        if branching is not None:
+            if branching < 1:
+                raise ValueError(f"branching must be >= 1, got {branching}")
+            ranks = np.argsort(rng.random(P.shape), axis=2)
+            P = np.where(ranks < branching, P, 0.0)
+        P /= P.sum(axis=2, keepdims=True)
+        R = rng.normal(size=(n_states, n_actions, n_states))
+        terminal = np.zeros(n_states, dtype=bool)
+        if n_terminal:
+            terminal[-n_terminal:] = True
+        return cls(P, R, gamma, terminal, None, f"random(S={n_states}, A={n_actions}, seed={seed})")

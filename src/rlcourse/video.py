@@ -1,0 +1,100 @@
+"""Render an episode headless and show it inline in a notebook.
+
+Rendering costs about 1000x a physics step, so render only for evaluation videos. MuJoCo
+renders through EGL (``MUJOCO_GL=egl``), which needs no display; this module sets it when
+the variable is unset, before MuJoCo is first imported.
+"""
+
+from __future__ import annotations
+
+import base64
+import os
+import tempfile
+from collections.abc import Callable
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+__all__ = ["record_episode", "show_video", "play"]
+
+
+def record_episode(
+    env_id: str,
+    policy: Callable[[np.ndarray], object],
+    *,
+    seed: int = 0,
+    max_steps: int = 1000,
+    env_kwargs: dict | None = None,
+) -> tuple[np.ndarray, float]:
+    """Run one episode with ``render_mode="rgb_array"`` and return its frames.
+
+    The env is made here and always closed here, even if the policy raises, so EGL does not
+    complain at interpreter exit.
+
+    Args:
+        env_id: a registered gymnasium id, for example ``"InvertedPendulum-v5"``.
+        policy: maps an observation to an action.
+        seed: passed to ``env.reset``.
+        max_steps: stop after this many steps even if the episode goes on.
+        env_kwargs: extra keyword arguments for ``gymnasium.make``.
+
+    Returns:
+        ``(frames, total_reward)`` with frames of shape ``(T + 1, height, width, 3)`` uint8.
+    """
+    import gymnasium as gym
+
+    if not isinstance(env_id, str):
+        raise TypeError(f"env_id must be a gymnasium id string, got {type(env_id).__name__}")
+    env = gym.make(env_id, render_mode="rgb_array", **(env_kwargs or {}))
+    try:
+        obs, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        total = 0.0
+        for _ in range(max_steps):
+            obs, reward, terminated, truncated, _ = env.step(policy(obs))
+            total += float(reward)
+            frames.append(env.render())
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    return np.stack(frames).astype(np.uint8), total
+
+
+def show_video(frames: np.ndarray, fps: int = 30, width: int = 360):
+    """Encode frames as an H.264 MP4 and return an inline HTML ``<video>`` element.
+
+    Args:
+        frames: ``(T, height, width, 3)`` uint8.
+        fps: frames per second of playback.
+        width: display width in pixels.
+
+    Returns:
+        An ``IPython.display.HTML`` object; make it the last expression of a cell.
+    """
+    import imageio.v2 as imageio
+    from IPython.display import HTML
+
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must have shape (T, height, width, 3), got {frames.shape}")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "episode.mp4")
+        imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", macro_block_size=16,
+                         ffmpeg_log_level="error")
+        with open(path, "rb") as f:
+            data = base64.b64encode(f.read()).decode("ascii")
+    return HTML(
+        f'<video width="{width}" controls autoplay loop muted playsinline '
+        f'src="data:video/mp4;base64,{data}"></video>'
+    )
+
+
+def play(env_id: str, policy: Callable[[np.ndarray], object], *, seed: int = 0,
+         max_steps: int = 1000, fps: int = 30, env_kwargs: dict | None = None):
+    """Record one episode of ``policy`` on ``env_id`` and return it as an inline video."""
+    frames, total = record_episode(env_id, policy, seed=seed, max_steps=max_steps,
+                                   env_kwargs=env_kwargs)
+    print(f"{env_id}: {len(frames) - 1} steps, return {total:.1f}")
+    return show_video(frames, fps=fps)
