@@ -669,15 +669,17 @@ def _result_fields(result, describe: str, dim: int) -> tuple[np.ndarray, np.ndar
 
 
 def run_cem_on_quadratic(cem: Callable, center: np.ndarray, seed: int, n_iterations: int = 30,
-                         population: int = 50) -> None:
+                         population: int = 100, elite_frac: float = 0.2,
+                         init_std: float = 2.0) -> None:
     """CEM must find the maximum of a quadratic, with the right number of evaluations."""
     dim = center.shape[0]
     objective = CountingQuadratic(center)
     describe = (f"cross_entropy_method(f, theta_dim={dim}, n_iterations={n_iterations}, "
-                f"population={population}, elite_frac=0.2, init_std=2.0, seed={seed}) with "
-                f"f(theta) = -||theta - c||^2")
+                f"population={population}, elite_frac={elite_frac}, init_std={init_std}, "
+                f"seed={seed}) with f(theta) = -||theta - c||^2")
     result = call(cem, objective, dim, n_iterations=n_iterations, population=population,
-                  elite_frac=0.2, init_std=2.0, extra_std=0.0, seed=seed, describe=describe)
+                  elite_frac=elite_frac, init_std=init_std, extra_std=0.0, seed=seed,
+                  describe=describe)
     mean, std, history = _result_fields(result, describe, dim)
     if objective.calls != n_iterations * population:
         fail(f"{describe} called the objective {objective.calls} times; it should evaluate each "
@@ -693,21 +695,22 @@ def run_cem_on_quadratic(cem: Callable, center: np.ndarray, seed: int, n_iterati
                  f"'elite_score', got {entry!r}")
         if elite_score < mean_score - 1e-9:
             fail(f"{describe}: history[{i}] has elite_score {elite_score:.4g} below mean_score "
-                 f"{mean_score:.4g}; the elite are the best-scoring samples")
+                 f"{mean_score:.4g}; the elite must be the highest scores (np.argsort sorts "
+                 "ascending, so take the last n_elite)")
     error = float(np.max(np.abs(mean - center)))
     if error > 0.05:
         start = -float(np.sum(center**2))
         end = -float(np.sum((mean - center) ** 2))
         if end < start:
             hint = ("the mean moved away from the maximum: the elite must be the highest scores "
-                    "(np.argsort sorts ascending)")
-        elif np.allclose(std, 2.0):
+                    "(np.argsort sorts ascending, so take the last n_elite)")
+        elif np.allclose(std, init_std):
             hint = "std never changed: refit std to the elite too, each iteration"
         else:
             hint = "refit mean and std to the elite, the top elite_frac of the population"
         fail(f"{describe}: after {n_iterations} iterations the mean should be within 0.05 of c = "
              f"{center.round(3)}, got {mean.round(3)}; {hint}")
-    if not (std < 2.0).all():
+    if not (std < init_std).all():
         fail(f"{describe}: std should shrink as the elite concentrate near the maximum, got "
              f"{std.round(4)}")
 

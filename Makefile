@@ -1,0 +1,74 @@
+# The course kit. Every target sets up what is missing first: run `make lab` or `make test`
+# on a fresh machine and nothing else is needed.
+#
+#   make lab [ARGS=...]   JupyterLab on labs/, headless; prints the URL
+#   make test [PYTEST_ARGS=...]  the whole test suite
+#   make release          regenerate labs/ from solutions/ with nbgrader
+#   make export           regenerate src/rlcourse/reference/ from the solution notebooks
+#   make lectures         run every lecture notebook in full mode into build/lectures/
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.rlcourse-installed
+export PATH := $(CURDIR)/$(BIN):$(PATH)
+export MUJOCO_GL ?= egl
+# Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
+PIP := $(BIN)/python -m pip --disable-pip-version-check
+
+.PHONY: lab test release export lectures setup sysdeps clean help
+
+help:
+	@sed -n '1,12p' Makefile | sed 's/^# \{0,1\}//'
+
+setup: $(STAMP)
+
+# The venv is rebuilt when the pins or the package metadata change.
+$(STAMP): requirements.txt pyproject.toml
+	@$(MAKE) --no-print-directory sysdeps
+	@$(PYTHON) -c 'import sys; v = sys.version_info[:2]; sys.exit(0 if v == (3, 11) else \
+	  f"Python 3.11 is required, but $(PYTHON) is {v[0]}.{v[1]}: run make PYTHON=python3.11 ...")'
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(PIP) install --quiet --upgrade "pip>=24" "setuptools>=68" wheel
+	$(PIP) install --quiet -r requirements.txt
+	$(PIP) install --quiet --no-deps --no-build-isolation -e .
+	@touch $(STAMP)
+	@echo "rlcourse is installed in $(VENV)"
+
+# Headless MuJoCo rendering needs EGL (Mesa). Installed from Debian where apt and root exist;
+# elsewhere, say what is missing and go on (only the videos need it).
+sysdeps:
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing EGL for headless MuJoCo rendering (apt-get)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq \
+	      libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 >/dev/null; \
+	  else \
+	    echo "warning: libEGL.so.1 not found; MuJoCo videos need it (Debian: apt-get install libegl1 libegl-mesa0)"; \
+	  fi; \
+	fi
+
+lab: $(STAMP)
+	$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=labs $(ARGS)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+release: $(STAMP)
+	@db=$$(mktemp -d)/release.db; cd autograder && for lab in ../solutions/lab*/; do \
+	  ../$(BIN)/nbgrader generate_assignment $$(basename $$lab) --force --log-level=WARN \
+	    --CourseDirectory.db_url=sqlite:///$$db || exit 1; \
+	done; echo "labs/ regenerated from solutions/"
+
+export: $(STAMP)
+	$(BIN)/python -m rlcourse.export
+
+lectures: $(STAMP)
+	@mkdir -p build/lectures
+	for nb in lectures/*.ipynb; do \
+	  (cd lectures && ../$(BIN)/papermill --cwd . $$(basename $$nb) ../build/lectures/$$(basename $$nb) -p FAST False) || exit 1; \
+	done
+
+clean:
+	rm -rf build .pytest_cache gradebook.db

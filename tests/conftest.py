@@ -1,0 +1,70 @@
+"""Shared helpers: the checkout's paths, notebook cells by grade_id, and mutant namespaces."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BIN = Path(sys.executable).parent
+LABS = ["lab01_mdps"]
+
+# Kernels started by tests must find the venv's tools (nbgrader calls alembic by name).
+os.environ["PATH"] = f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def load_notebook(path: Path) -> dict:
+    return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+def cell_source(cell: dict) -> str:
+    source = cell["source"]
+    return "".join(source) if isinstance(source, list) else source
+
+
+def cells_by_grade_id(path: Path) -> dict[str, dict]:
+    """Every nbgrader cell of a notebook, keyed by its grade_id."""
+    out = {}
+    for cell in load_notebook(path)["cells"]:
+        grade_id = cell.get("metadata", {}).get("nbgrader", {}).get("grade_id")
+        if grade_id:
+            out[grade_id] = cell
+    return out
+
+
+def solution_path(lab: str) -> Path:
+    return REPO / "solutions" / lab / f"{lab}.ipynb"
+
+
+def lab_path(lab: str) -> Path:
+    return REPO / "labs" / lab / f"{lab}.ipynb"
+
+
+def mutate(source: str, edits) -> str:
+    """Apply a mutant's edits; each ``old`` text must be in the cell exactly once."""
+    for old, new in edits:
+        count = source.count(old)
+        assert count == 1, f"mutant edit {old!r} matches {count} times; update tests/mutants"
+        source = source.replace(old, new)
+    return source
+
+
+def mutant_namespace(lab: str, mutant) -> dict:
+    """The reference module's namespace with one solution cell replaced by the mutant's."""
+    import importlib
+
+    module = importlib.import_module(f"rlcourse.reference.{lab}")
+    namespace = dict(vars(module))
+    source = cell_source(cells_by_grade_id(solution_path(lab))[mutant.cell])
+    exec(compile(mutate(source, mutant.edits), f"<mutant {mutant.name}>", "exec"), namespace)
+    return namespace
+
+
+@pytest.fixture(scope="session")
+def repo() -> Path:
+    return REPO

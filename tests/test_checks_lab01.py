@@ -1,0 +1,121 @@
+"""Lab 01's checks: the reference passes for many seeds, every known mistake fails by name."""
+
+from __future__ import annotations
+
+import pytest
+
+from rlcourse.checks import CheckError, check, names, run_check
+from rlcourse.reference import lab01_mdps as reference
+from tests.conftest import mutant_namespace
+from tests.mutants.lab01 import MUTANTS
+
+CHECKS = {
+    "lab01.rollout": (reference.rollout,),
+    "lab01.estimate_return": (reference.estimate_return,),
+    "lab01.categorical": (reference.Categorical,),
+    "lab01.diag_gaussian": (reference.DiagGaussian,),
+    "lab01.cem": (reference.cross_entropy_method,),
+}
+SEEDS = range(20)
+
+
+def test_every_registered_check_is_exercised_here():
+    assert names("lab01") == sorted(CHECKS)
+    assert names("lab01", hidden=True) == sorted(CHECKS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_reference_passes_for_20_seeds(name, hidden):
+    for seed in SEEDS:
+        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+        assert verdict.n_cases > 0
+
+
+def first_failure(mutant, seed: int):
+    namespace = mutant_namespace("lab01_mdps", mutant)
+    for name, args in mutant.checks:
+        for hidden in (False, True):
+            verdict = run_check(name, *(namespace[a] for a in args), seed=seed, hidden=hidden)
+            if not verdict.passed:
+                return verdict
+    return None
+
+
+def test_catalogue_has_at_least_three_mistakes_per_exercise():
+    per_test_cell = {}
+    for mutant in MUTANTS:
+        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
+    assert set(per_test_cell) == {"check_rollout", "check_estimate_return",
+                                  "check_distributions", "check_cem"}
+    assert min(per_test_cell.values()) >= 3, per_test_cell
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed):
+    verdict = first_failure(mutant, seed)
+    assert verdict is not None, f"no check caught: {mutant.name}"
+    assert mutant.message in verdict.message, verdict.message
+
+
+def test_check_prints_a_tick_on_success(capsys):
+    verdict = check("lab01.categorical", reference.Categorical)
+    assert verdict.passed
+    assert capsys.readouterr().out.startswith("\u2714 lab01.categorical: ")
+
+
+def test_check_raises_check_error_with_the_message():
+    mutant = next(m for m in MUTANTS if m.name == "samples by argmax")
+    broken = mutant_namespace("lab01_mdps", mutant)["Categorical"]
+    with pytest.raises(CheckError, match="argmax is greedy") as info:
+        check("lab01.categorical", broken)
+    # IPython renders only the message, not the check's internals.
+    assert info.value._render_traceback_() == [f"\x1b[31mCheckError\x1b[0m: {info.value}"]
+
+
+def test_an_unfinished_exercise_is_told_to_replace_the_stub():
+    def rollout(env, policy, max_steps, seed):
+        raise NotImplementedError()
+
+    verdict = run_check("lab01.rollout", rollout)
+    assert not verdict.passed
+    assert "Replace `raise NotImplementedError()` with your code" in verdict.message
+
+
+def test_a_crash_in_student_code_names_the_call_and_the_line():
+    def estimate_return(env, policy, n_episodes, max_steps, seed):
+        returns = [1.0, 2.0]
+        return returns[5], 0.0
+
+    verdict = run_check("lab01.estimate_return", estimate_return)
+    assert not verdict.passed
+    assert verdict.message.startswith("estimate_return(CartPole-v1, balancing_policy, n_episodes=5")
+    assert "IndexError: list index out of range" in verdict.message
+    assert "return returns[5], 0.0" in verdict.message
+
+
+def test_a_wrong_return_type_is_named():
+    verdict = run_check("lab01.rollout", lambda env, policy, max_steps, seed: [1, 2, 3])
+    assert not verdict.passed
+    assert "returned a list without obs, actions" in verdict.message
+
+
+def test_unknown_check_names_say_what_exists():
+    with pytest.raises(LookupError, match="lab01 has: lab01.categorical"):
+        run_check("lab01.nope", reference.rollout)
+    with pytest.raises(LookupError, match="no checks for 'lab99'"):
+        run_check("lab99.anything", reference.rollout)
+    with pytest.raises(ValueError, match="look like 'lab01.rollout'"):
+        run_check("rollout", reference.rollout)
+
+
+def test_missing_hidden_checks_say_where_they_run(monkeypatch, tmp_path):
+    import rlcourse.checks as checks
+
+    monkeypatch.setenv("RLCOURSE_HIDDEN_CHECKS", str(tmp_path / "nowhere"))
+    monkeypatch.setattr(checks, "_HIDDEN", {})
+    with pytest.raises(LookupError, match="they run when the course is graded"):
+        run_check("lab01.rollout", reference.rollout, hidden=True)
