@@ -12,6 +12,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.rlcourse-installed
+RELEASE_DIR ?= labs
 export PATH := $(CURDIR)/$(BIN):$(PATH)
 export MUJOCO_GL ?= egl
 # Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
@@ -58,8 +59,9 @@ test: $(STAMP)
 release: $(STAMP)
 	@db=$$(mktemp -d)/release.db; cd autograder && for lab in ../solutions/lab*/; do \
 	  ../$(BIN)/nbgrader generate_assignment $$(basename $$lab) --force --log-level=WARN \
-	    --CourseDirectory.db_url=sqlite:///$$db || exit 1; \
-	done; echo "labs/ regenerated from solutions/"
+	    --CourseDirectory.db_url=sqlite:///$$db \
+	    --CourseDirectory.release_directory=$(abspath $(RELEASE_DIR)) || exit 1; \
+	done; echo "$(RELEASE_DIR)/ regenerated from solutions/"
 
 export: $(STAMP)
 	$(BIN)/python -m rlcourse.export

@@ -62,8 +62,7 @@ def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed):
 
 
 def test_check_prints_a_tick_on_success(capsys):
-    verdict = check("lab01.categorical", reference.Categorical)
-    assert verdict.passed
+    assert check("lab01.categorical", reference.Categorical) is None
     assert capsys.readouterr().out.startswith("\u2714 lab01.categorical: ")
 
 

@@ -23,6 +23,7 @@ import importlib.util
 import os
 import sys
 import traceback
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -215,7 +216,10 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
     """
     check_fn = _load(name, hidden)
     try:
-        n_cases = check_fn(*fns, seed=seed)
+        # A warning would reach stderr, and nbgrader zeroes a test cell that writes there.
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            n_cases = check_fn(*fns, seed=seed)
     except CheckFailure as failure:
         return Verdict(name, False, str(failure), 0, hidden)
     except Exception as exc:  # a failure the check did not foresee: still a verdict
@@ -230,8 +234,11 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
     return Verdict(name, True, f"{n_cases} cases passed", n_cases, hidden)
 
 
-def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> Verdict:
+def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> None:
     """Run a check from a notebook cell: print the verdict, raise :class:`CheckError` if wrong.
+
+    It returns None on purpose: nbgrader reads a number left as a test cell's value as
+    partial credit, so a check cell shows only what it prints.
 
     Args:
         name: the check's name, ``"labNN.exercise"``.
@@ -243,5 +250,5 @@ def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> Ver
     label = f"{name} (hidden)" if hidden else name
     if verdict.passed:
         print(f"\u2714 {label}: {verdict.message}")
-        return verdict
+        return None
     raise CheckError(f"{label}: {verdict.message}")

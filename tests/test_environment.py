@@ -1,0 +1,57 @@
+"""The two install routes (pip + requirements.txt, conda + environment.yml) cannot drift."""
+
+from __future__ import annotations
+
+import re
+import sys
+from importlib import metadata
+
+from tests.conftest import REPO
+
+
+def requirement_pins() -> dict[str, str]:
+    pins = {}
+    for line in (REPO / "requirements.txt").read_text().splitlines():
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        match = re.fullmatch(r"([A-Za-z0-9_.\-\[\]]+)==([A-Za-z0-9_.+\-]+)", line)
+        assert match, f"requirements.txt: {line!r} is not pinned with =="
+        pins[match.group(1).lower().replace("_", "-")] = match.group(2)
+    return pins
+
+
+def test_environment_yml_installs_requirements_and_the_package_and_pins_nothing_else():
+    text = (REPO / "environment.yml").read_text()
+    lines = [line.split("#", 1)[0].strip() for line in text.splitlines()]
+    entries = [line[1:].strip() for line in lines if line.startswith("- ")]
+    assert "python=3.11" in entries
+    assert "-r requirements.txt" in entries
+    assert "-e ." in entries
+    allowed = {"conda-forge", "python=3.11", "pip", "pip:", "-r requirements.txt", "-e ."}
+    extra = [e for e in entries if e not in allowed]
+    assert not extra, f"environment.yml pins things outside requirements.txt: {extra}"
+
+
+def test_the_key_stack_is_pinned():
+    pins = requirement_pins()
+    assert pins["torch"] == "2.13.0"
+    assert pins["gymnasium"].startswith("1.")
+    assert pins["mujoco"].startswith("3.3.")
+    assert pins["nbgrader"].startswith("0.9.")
+    assert pins["jupyterlab"].startswith("4.")
+    for name in ("matplotlib", "pytest", "papermill", "tqdm", "imageio", "ipykernel"):
+        assert name in pins, f"{name} must be pinned in requirements.txt"
+
+
+def test_the_running_environment_matches_the_pins():
+    assert sys.version_info[:2] == (3, 11)
+    for name, version in requirement_pins().items():
+        installed = metadata.version(name)
+        assert installed.split("+")[0] == version, f"{name}: pinned {version}, installed {installed}"
+
+
+def test_pyproject_pins_no_versions():
+    text = (REPO / "pyproject.toml").read_text()
+    deps = re.search(r"^dependencies = \[(.*?)\]", text, re.M | re.S).group(1)
+    assert not re.search(r"[=<>~]", deps), f"pyproject.toml pins versions: {deps}"

@@ -1,0 +1,192 @@
+"""The support library: tabular MDPs, seeding, plotting, video, and the reference export."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from rlcourse import Trajectory, fast_mode, seed_everything
+from rlcourse.export import export_all
+from rlcourse.mdp import TabularMDP
+from rlcourse.plotting import plot_learning_curve
+from rlcourse.reference import lab01_mdps as reference
+from tests.conftest import REPO
+
+
+# --- TabularMDP ---------------------------------------------------------------------------------
+
+def test_frozen_lake_model_rows_are_distributions_and_holes_and_goal_are_terminal():
+    env = gym.make("FrozenLake-v1")
+    mdp = TabularMDP.from_gym(env, gamma=0.99)
+    env.close()
+    assert (mdp.n_states, mdp.n_actions) == (16, 4)
+    np.testing.assert_allclose(mdp.P.sum(axis=2), 1.0)
+    assert sorted(np.flatnonzero(mdp.terminal)) == [5, 7, 11, 12, 15]
+    assert mdp.initial[0] == 1.0
+    # Slippery: from state 0 pushing right lands on 1 (1/3), 4 (1/3) or stays at 0 (1/3).
+    np.testing.assert_allclose(mdp.P[0, 2, [0, 1, 4]], [1 / 3, 1 / 3, 1 / 3])
+    # Only the step into the goal pays.
+    assert mdp.R[14, 2, 15] == 1.0 and mdp.R.sum() == pytest.approx(mdp.R[:, :, 15].sum())
+
+
+def test_terminal_states_absorb_with_zero_reward():
+    mdp = TabularMDP.random(5, 3, seed=0, n_terminal=2)
+    for s in (3, 4):
+        np.testing.assert_array_equal(mdp.P[s, :, s], 1.0)
+        np.testing.assert_array_equal(mdp.R[s], 0.0)
+
+
+def test_random_mdp_is_reproducible_and_respects_branching():
+    a, b = TabularMDP.random(6, 2, seed=3, branching=2), TabularMDP.random(6, 2, seed=3, branching=2)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert ((a.P > 0).sum(axis=2) <= 2).all()
+    assert not np.array_equal(a.P, TabularMDP.random(6, 2, seed=4, branching=2).P)
+
+
+def test_cliff_walking_model_loads():
+    env = gym.make("CliffWalking-v1")
+    mdp = TabularMDP.from_gym(env)
+    env.close()
+    assert mdp.n_states == 48 and mdp.terminal[47]
+    assert mdp.expected_reward().shape == (48, 4)
+
+
+def test_mdp_arrays_are_read_only():
+    mdp = TabularMDP.random(3, 2, seed=0)
+    with pytest.raises(ValueError):
+        mdp.P[0, 0, 0] = 1.0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"P": np.ones((2, 2, 3)) / 3, "R": np.zeros((2, 2, 3))}, "last axis"),
+        ({"P": np.ones((2, 2, 2)), "R": np.zeros((2, 2, 2))}, "probability distribution"),
+        ({"P": np.ones((2, 2, 2)) / 2, "R": np.zeros((2, 2))}, "R must have 3 dimensions"),
+        ({"P": np.ones((2, 2, 2)) / 2, "R": np.zeros((2, 2, 2)), "gamma": 1.5}, "gamma must lie"),
+    ],
+)
+def test_bad_mdp_arrays_are_rejected_with_the_argument_named(kwargs, message):
+    args = {"gamma": 0.9, "terminal": np.zeros(2, dtype=bool), **kwargs}
+    with pytest.raises(ValueError, match=message):
+        TabularMDP(**args)
+
+
+def test_from_gym_rejects_envs_without_a_model():
+    env = gym.make("CartPole-v1")
+    with pytest.raises(TypeError, match="env.unwrapped.P"):
+        TabularMDP.from_gym(env)
+    env.close()
+
+
+# --- sampling -----------------------------------------------------------------------------------
+
+def test_fast_mode_reads_the_environment(monkeypatch):
+    monkeypatch.setenv("RLCOURSE_FAST", "1")
+    assert fast_mode()
+    monkeypatch.setenv("RLCOURSE_FAST", "0")
+    assert not fast_mode()
+
+
+def test_seed_everything_seeds_numpy_and_torch():
+    seed_everything(5)
+    a = (np.random.rand(), torch.rand(1).item())
+    seed_everything(5)
+    assert (np.random.rand(), torch.rand(1).item()) == a
+    with pytest.raises(TypeError, match="seed must be an int"):
+        seed_everything("5")
+
+
+# --- reference (exported from the solution notebook) --------------------------------------------
+
+def test_reference_modules_are_in_sync_with_the_solution_notebooks():
+    stale = export_all(REPO, check=True)
+    assert not stale, f"stale: {stale}; run `make export`"
+
+
+def test_rollout_keeps_terminated_and_truncated_apart():
+    env = gym.make("CartPole-v1")
+    traj = reference.rollout(env, lambda obs: 1, max_steps=500, seed=0)
+    assert isinstance(traj, Trajectory) and traj.terminated[-1] and not traj.truncated.any()
+    traj = reference.rollout(env, lambda obs: int(obs @ [0, 0.5, 1, 1.5] > 0), 40, seed=0)
+    assert len(traj) == 40 and traj.truncated[-1] and not traj.terminated.any()
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("args", "error", "message"),
+    [
+        (("not an env", lambda o: 0, 10, 0), TypeError, "env must be a gymnasium.Env"),
+        ((None, 3, 10, 0), TypeError, "env must be"),
+        (("env", "policy", 10, 0), TypeError, "policy must be callable obs -> action, got str"),
+        (("env", lambda o: 0, 0, 0), ValueError, "max_steps must be an int >= 1, got 0"),
+        (("env", lambda o: 0, 2.5, 0), ValueError, "max_steps must be an int >= 1, got 2.5"),
+    ],
+)
+def test_rollout_rejects_bad_input_naming_the_argument(args, error, message):
+    env = gym.make("CartPole-v1")
+    args = (env if args[0] == "env" else args[0], *args[1:])
+    with pytest.raises(error, match=message):
+        reference.rollout(*args)
+    env.close()
+
+
+def test_estimate_return_needs_two_episodes():
+    env = gym.make("CartPole-v1")
+    with pytest.raises(ValueError, match="n_episodes must be an int >= 2, got 1"):
+        reference.estimate_return(env, lambda o: 0, 1, 10, 0)
+    env.close()
+
+
+def test_distributions_reject_bad_shapes():
+    with pytest.raises(TypeError, match="logits must be a tensor"):
+        reference.Categorical([0.0, 1.0])
+    with pytest.raises(ValueError, match="log_std must be a tensor of shape"):
+        reference.DiagGaussian(torch.zeros(3), torch.zeros(2))
+
+
+def test_policies_plug_into_rollout_and_are_seeded():
+    env = gym.make("CartPole-v1")
+    a = reference.rollout(env, reference.CategoricalPolicy(4, 2, seed=1).act, 50, seed=0)
+    b = reference.rollout(env, reference.CategoricalPolicy(4, 2, seed=1).act, 50, seed=0)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    env.close()
+    env = gym.make("InvertedPendulum-v5")
+    traj = reference.rollout(env, reference.GaussianPolicy(4, 1, seed=0).act, 20, seed=0)
+    assert traj.actions.shape == (len(traj), 1)
+    env.close()
+
+
+def test_cem_rejects_an_empty_elite():
+    with pytest.raises(ValueError, match="elite_frac"):
+        reference.cross_entropy_method(lambda t: 0.0, 2, 1, population=10, elite_frac=0.01)
+
+
+# --- plotting and video -------------------------------------------------------------------------
+
+def test_learning_curve_labels_steps_and_draws_a_band_for_several_runs():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    ax = plot_learning_curve([0, 10, 20], [[1, 2, 3], [3, 4, 5]], label="a", target=4)
+    assert ax.get_xlabel() == "environment steps"
+    assert len(ax.collections) == 1  # the +-1 std band
+    with pytest.raises(ValueError, match="returns must have shape"):
+        plot_learning_curve([0, 1], [1, 2, 3])
+
+
+@pytest.mark.slow
+def test_mujoco_episode_renders_headless_to_an_inline_mp4():
+    from rlcourse.video import record_episode, show_video
+
+    frames, total = record_episode("InvertedPendulum-v5", lambda obs: np.zeros(1), seed=0,
+                                   max_steps=10)
+    assert frames.shape[0] == 11 and frames.shape[-1] == 3 and frames.dtype == np.uint8
+    assert frames.std() > 0, "the frames are blank"
+    assert total > 0
+    html = show_video(frames, fps=30).data
+    assert html.startswith("<video") and "data:video/mp4;base64," in html
+    with pytest.raises(TypeError, match="env_id must be a gymnasium id"):
+        record_episode(gym.make("CartPole-v1"), lambda obs: 0)

@@ -1,0 +1,140 @@
+"""Notebooks: clean sources, labs/ generated from solutions/, and every notebook runs."""
+
+from __future__ import annotations
+
+import filecmp
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.conftest import BIN, LABS, REPO, cell_source, cells_by_grade_id, lab_path, load_notebook
+
+ALL_NOTEBOOKS = sorted(
+    p.relative_to(REPO).as_posix()
+    for folder in ("lectures", "solutions", "labs")
+    for p in (REPO / folder).rglob("*.ipynb")
+    if ".ipynb_checkpoints" not in p.parts
+)
+EXECUTED = sorted(n for n in ALL_NOTEBOOKS if not n.startswith("labs/"))
+
+
+def test_there_are_notebooks_for_every_lab():
+    for lab in LABS:
+        assert f"solutions/{lab}/{lab}.ipynb" in ALL_NOTEBOOKS
+        assert f"labs/{lab}/{lab}.ipynb" in ALL_NOTEBOOKS
+    assert any(n.startswith("lectures/01_") for n in ALL_NOTEBOOKS)
+
+
+@pytest.mark.parametrize("name", ALL_NOTEBOOKS)
+def test_notebook_is_committed_without_outputs(name):
+    for i, cell in enumerate(load_notebook(REPO / name)["cells"]):
+        if cell["cell_type"] == "code":
+            assert cell.get("outputs") == [], f"{name} cell {i} has outputs"
+            assert cell.get("execution_count") is None, f"{name} cell {i} has an execution count"
+
+
+@pytest.mark.parametrize("name", EXECUTED)
+def test_notebook_has_a_title_a_seed_and_a_parameters_cell(name):
+    cells = load_notebook(REPO / name)["cells"]
+    assert cells[0]["cell_type"] == "markdown" and cell_source(cells[0]).startswith("# ")
+    assert "timestamps" in cell_source(cells[0]).lower() or "Follows" in cell_source(cells[0])
+    code = [c for c in cells if c["cell_type"] == "code"]
+    seeded = [i for i, c in enumerate(code[:2]) if "seed_everything(" in cell_source(c)]
+    assert seeded, f"{name}: the first code cells must seed everything"
+    params = [c for c in code if "parameters" in c.get("metadata", {}).get("tags", [])]
+    assert len(params) == 1, f"{name}: exactly one cell must be tagged `parameters`"
+    assert "FAST = fast_mode()" in cell_source(params[0])
+
+
+def test_labs_are_exactly_what_make_release_produces(tmp_path):
+    out = tmp_path / "release"
+    result = subprocess.run(["make", "--no-print-directory", "release", f"RELEASE_DIR={out}"],
+                            cwd=REPO, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    comparison = filecmp.dircmp(out, REPO / "labs")
+
+    def differences(cmp, prefix=""):
+        found = [prefix + n for n in cmp.left_only + cmp.right_only + cmp.diff_files]
+        found = [f for f in found if "__pycache__" not in f]
+        for name, sub in cmp.subdirs.items():
+            found += differences(sub, f"{prefix}{name}/")
+        return found
+
+    # filecmp compares shallowly by stat; compare bytes to be sure.
+    diffs = differences(comparison)
+    for path in out.rglob("*.ipynb"):
+        twin = REPO / "labs" / path.relative_to(out)
+        if twin.exists() and twin.read_bytes() != path.read_bytes():
+            diffs.append(str(path.relative_to(out)))
+    assert not diffs, f"labs/ differs from `make release` output: {sorted(set(diffs))}"
+
+
+@pytest.mark.parametrize("lab", LABS)
+def test_nbgrader_metadata_survives_the_release(lab):
+    source = cells_by_grade_id(REPO / "solutions" / lab / f"{lab}.ipynb")
+    release = cells_by_grade_id(lab_path(lab))
+    assert set(source) == set(release)
+    for grade_id, cell in source.items():
+        before, after = cell["metadata"]["nbgrader"], release[grade_id]["metadata"]["nbgrader"]
+        for key in ("grade", "solution", "locked", "points"):
+            assert before.get(key) == after.get(key), f"{lab}:{grade_id}:{key}"
+        assert "checksum" in after, f"{lab}:{grade_id} lost its checksum"
+    points = sum(c["metadata"]["nbgrader"].get("points", 0) for c in source.values())
+    assert points > 0
+
+
+@pytest.mark.parametrize("lab", LABS)
+def test_lab_shows_stubs_and_one_line_check_cells(lab):
+    for grade_id, cell in cells_by_grade_id(lab_path(lab)).items():
+        meta, text = cell["metadata"]["nbgrader"], cell_source(cell)
+        assert "BEGIN SOLUTION" not in text and "HIDDEN TESTS" not in text
+        if meta.get("solution"):
+            assert "raise NotImplementedError()" in text, grade_id
+        if meta.get("grade"):
+            lines = [line for line in text.splitlines() if line.strip()]
+            assert lines and all(line.startswith("check(") for line in lines), (grade_id, lines)
+    solution = cells_by_grade_id(REPO / "solutions" / lab / f"{lab}.ipynb")
+    hidden = [g for g, c in solution.items() if "BEGIN HIDDEN TESTS" in cell_source(c)]
+    assert hidden, "the solution notebook has no hidden tests"
+
+
+def execute(name: str, tmp_path: Path) -> tuple[dict, float]:
+    """Run a notebook top to bottom in fast mode in a fresh kernel, as Restart & Run All does."""
+    import papermill
+
+    path = REPO / name
+    out = tmp_path / path.name
+    env_backup = os.environ.get("RLCOURSE_FAST")
+    os.environ["RLCOURSE_FAST"] = "1"
+    start = time.perf_counter()
+    try:
+        papermill.execute_notebook(str(path), str(out), parameters={"FAST": True},
+                                   cwd=str(path.parent), kernel_name="python3",
+                                   progress_bar=False, execution_timeout=600)
+    finally:
+        if env_backup is None:
+            os.environ.pop("RLCOURSE_FAST", None)
+        else:
+            os.environ["RLCOURSE_FAST"] = env_backup
+    return load_notebook(out), time.perf_counter() - start
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", EXECUTED)
+def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path):
+    nb, seconds = execute(name, tmp_path)
+    print(f"{name}: {seconds:.1f} s in fast mode")
+    assert seconds < 600
+    injected = [c for c in nb["cells"] if "injected-parameters" in c["metadata"].get("tags", [])]
+    assert injected, "papermill did not inject the parameters"
+    for cell in nb["cells"]:
+        meta = cell.get("metadata", {}).get("nbgrader", {})
+        if meta.get("grade"):
+            text = "".join("".join(o.get("text", "")) for o in cell["outputs"])
+            assert "\u2714" in text, f"{name}:{meta['grade_id']} did not pass: {cell['outputs']}"
+            streams = {o.get("name") for o in cell["outputs"] if o["output_type"] == "stream"}
+            assert "stderr" not in streams, f"{name}:{meta['grade_id']} wrote to stderr"
