@@ -50,8 +50,10 @@ sysdeps:
 	  fi; \
 	fi
 
+# Containers and CI often run as root; JupyterLab refuses that without --allow-root.
 lab: $(STAMP)
-	$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=labs $(ARGS)
+	$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=labs \
+	  $(if $(filter 0,$(shell id -u)),--allow-root) $(ARGS)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest $(PYTEST_ARGS)

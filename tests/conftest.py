@@ -11,7 +11,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-LABS = ["lab01_mdps"]
+# Every lab with a solution notebook, e.g. "lab01_mdps"; its mistakes live in tests/mutants/lab01.py.
+LABS = sorted(p.name for p in (REPO / "solutions").glob("lab*") if (p / f"{p.name}.ipynb").exists())
 
 # Kernels started by tests must find the venv's tools (nbgrader calls alembic by name).
 os.environ["PATH"] = f"{BIN}{os.pathsep}{os.environ.get('PATH', '')}"
@@ -68,3 +69,15 @@ def mutant_namespace(lab: str, mutant) -> dict:
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO
+
+
+def mutants_of(lab: str) -> list:
+    """The catalogue of known mistakes of a lab (``tests/mutants/labNN.py``)."""
+    import importlib
+
+    return importlib.import_module(f"tests.mutants.{lab.split('_')[0]}").MUTANTS
+
+
+def total_points(lab: str) -> float:
+    return sum(c["metadata"]["nbgrader"].get("points", 0)
+               for c in cells_by_grade_id(solution_path(lab)).values())

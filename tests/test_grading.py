@@ -10,10 +10,19 @@ import subprocess
 
 import pytest
 
-from tests.conftest import BIN, REPO, cell_source, lab_path, load_notebook, mutate, solution_path
-from tests.mutants.lab01 import MUTANTS
+from tests.conftest import (
+    BIN,
+    LABS,
+    REPO,
+    cell_source,
+    lab_path,
+    load_notebook,
+    mutants_of,
+    mutate,
+    solution_path,
+    total_points,
+)
 
-LAB = "lab01_mdps"
 pytestmark = pytest.mark.slow
 
 
@@ -24,8 +33,8 @@ def nbgrader(*args, env, timeout=3000):
     return result
 
 
-def mutant_notebook(mutant) -> dict:
-    nb = load_notebook(solution_path(LAB))
+def mutant_notebook(lab: str, mutant) -> dict:
+    nb = load_notebook(solution_path(lab))
     for cell in nb["cells"]:
         if cell.get("metadata", {}).get("nbgrader", {}).get("grade_id") == mutant.cell:
             cell["source"] = mutate(cell_source(cell), mutant.edits)
@@ -33,15 +42,28 @@ def mutant_notebook(mutant) -> dict:
     raise AssertionError(f"no cell {mutant.cell}")
 
 
-@pytest.fixture(scope="module")
-def graded(tmp_path_factory):
-    """A copy of the course, with submissions graded by `nbgrader autograde`."""
-    root = tmp_path_factory.mktemp("course")
+_GRADED: dict[str, dict] = {}
+
+
+@pytest.fixture(params=LABS)
+def graded(request, tmp_path_factory):
+    """A copy of the course, with one lab's submissions graded by `nbgrader autograde`.
+
+    Graded once per lab and reused by every test of that lab.
+    """
+    lab = request.param
+    if lab not in _GRADED:
+        _GRADED[lab] = grade_lab(lab, tmp_path_factory.mktemp(f"course-{lab}"))
+    return _GRADED[lab]
+
+
+def grade_lab(lab: str, root) -> dict:
+    LAB = lab  # noqa: N806
     shutil.copytree(REPO / "solutions", root / "solutions")
     submissions = {"reference": load_notebook(solution_path(LAB)),
                    "blank": load_notebook(lab_path(LAB))}
-    for i, mutant in enumerate(MUTANTS):
-        submissions[f"mutant-{i:02d}"] = mutant_notebook(mutant)
+    for i, mutant in enumerate(mutants_of(lab)):
+        submissions[f"mutant-{i:02d}"] = mutant_notebook(lab, mutant)
     for student, nb in submissions.items():
         folder = root / "submitted" / student / LAB
         folder.mkdir(parents=True)
@@ -61,7 +83,7 @@ def graded(tmp_path_factory):
         for student in submissions:
             notebook = gradebook.find_submission_notebook(LAB, LAB, student)
             scores[student] = {g.name: (g.score, g.max_score) for g in notebook.grades}
-    return {"root": root, "scores": scores}
+    return {"lab": lab, "root": root, "scores": scores}
 
 
 def test_the_solution_scores_full_marks(graded):
@@ -69,7 +91,7 @@ def test_the_solution_scores_full_marks(graded):
     assert scores, "no graded cells"
     for cell, (score, max_score) in scores.items():
         assert score == max_score > 0, f"{cell}: {score}/{max_score}"
-    assert sum(s for s, _ in scores.values()) == 10
+    assert sum(s for s, _ in scores.values()) == total_points(graded["lab"])
 
 
 def test_the_released_lab_fails_every_graded_test(graded):
@@ -77,12 +99,16 @@ def test_the_released_lab_fails_every_graded_test(graded):
         assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
 
 
-@pytest.mark.parametrize("index", range(len(MUTANTS)), ids=[m.name for m in MUTANTS])
-def test_each_mutant_loses_the_points_of_its_exercise(graded, index):
-    mutant = MUTANTS[index]
-    scores = graded["scores"][f"mutant-{index:02d}"]
-    score, max_score = scores[mutant.test_cell]
-    assert score == 0 < max_score, f"{mutant.name}: {mutant.test_cell} scored {score}/{max_score}"
+def test_each_mutant_loses_the_points_of_its_exercise(graded):
+    lost = []
+    for index, mutant in enumerate(mutants_of(graded["lab"])):
+        scores = graded["scores"][f"mutant-{index:02d}"]
+        score, max_score = scores[mutant.test_cell]
+        if not score == 0 < max_score:
+            lost.append(f"{mutant.name}: {mutant.test_cell} scored {score}/{max_score}")
+    assert not lost, lost
+    assert len(mutants_of(graded["lab"])) >= 3
+
 
 
 def test_the_export_csv_holds_every_student(graded):
@@ -90,15 +116,19 @@ def test_the_export_csv_holds_every_student(graded):
 
     with open(graded["root"] / "grades.csv") as f:
         rows = {row["student_id"]: row for row in csv.DictReader(f)}
-    assert float(rows["reference"]["score"]) == float(rows["reference"]["max_score"]) == 10
+    full = total_points(graded["lab"])
+    assert float(rows["reference"]["score"]) == float(rows["reference"]["max_score"]) == full
     assert float(rows["blank"]["score"]) == 0
-    assert len(rows) == 2 + len(MUTANTS)
+    assert len(rows) == 2 + len(mutants_of(graded["lab"]))
 
 
 def test_autograded_notebooks_keep_the_nbgrader_metadata(graded):
-    path = graded["root"] / "autograded" / "reference" / LAB / f"{LAB}.ipynb"
+    lab = graded["lab"]
+    path = graded["root"] / "autograded" / "reference" / lab / f"{lab}.ipynb"
     cells = [c for c in load_notebook(path)["cells"] if "nbgrader" in c["metadata"]]
-    assert {c["metadata"]["nbgrader"]["grade_id"] for c in cells} >= {"check_rollout", "check_cem"}
+    graded_ids = {c["metadata"]["nbgrader"]["grade_id"] for c in cells
+                  if c["metadata"]["nbgrader"].get("grade")}
+    assert graded_ids == {m.test_cell for m in mutants_of(lab)}, "a graded cell has no mutant"
     hidden = [c for c in cells if "BEGIN HIDDEN TESTS" in cell_source(c)]
     assert hidden, "the hidden tests were not put back for grading"
     for cell in hidden:

@@ -42,11 +42,20 @@ def record_episode(
     Returns:
         ``(frames, total_reward)`` with frames of shape ``(T + 1, height, width, 3)`` uint8.
     """
+    frames, total, _ = _record(env_id, policy, seed, max_steps, env_kwargs)
+    return frames, total
+
+
+def _record(env_id, policy, seed, max_steps, env_kwargs) -> tuple[np.ndarray, float, str]:
+    """Frames, total reward, and how the episode ended, in words."""
     import gymnasium as gym
 
     if not isinstance(env_id, str):
         raise TypeError(f"env_id must be a gymnasium id string, got {type(env_id).__name__}")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps must be an int >= 1, got {max_steps!r}")
     env = gym.make(env_id, render_mode="rgb_array", **(env_kwargs or {}))
+    ending = f"cut off by max_steps={max_steps} (truncated)"
     try:
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]
@@ -55,11 +64,15 @@ def record_episode(
             obs, reward, terminated, truncated, _ = env.step(policy(obs))
             total += float(reward)
             frames.append(env.render())
-            if terminated or truncated:
+            if terminated:
+                ending = "terminated"
+                break
+            if truncated:
+                ending = "truncated by the env's time limit"
                 break
     finally:
         env.close()
-    return np.stack(frames).astype(np.uint8), total
+    return np.stack(frames).astype(np.uint8), total, ending
 
 
 def show_video(frames: np.ndarray, fps: int = 30, width: int = 360):
@@ -94,7 +107,6 @@ def show_video(frames: np.ndarray, fps: int = 30, width: int = 360):
 def play(env_id: str, policy: Callable[[np.ndarray], object], *, seed: int = 0,
          max_steps: int = 1000, fps: int = 30, env_kwargs: dict | None = None):
     """Record one episode of ``policy`` on ``env_id`` and return it as an inline video."""
-    frames, total = record_episode(env_id, policy, seed=seed, max_steps=max_steps,
-                                   env_kwargs=env_kwargs)
-    print(f"{env_id}: {len(frames) - 1} steps, return {total:.1f}")
+    frames, total, ending = _record(env_id, policy, seed, max_steps, env_kwargs)
+    print(f"{env_id}: {len(frames) - 1} steps, return {total:.1f}, {ending}")
     return show_video(frames, fps=fps)

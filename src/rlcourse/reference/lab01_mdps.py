@@ -136,7 +136,8 @@ class DiagGaussian:
 
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw one action per distribution: ``(..., d)``."""
-        noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype)
+        noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype,
+                            device=self.mean.device)
         return (self.mean + self.log_std.exp() * noise).detach()
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
@@ -173,8 +174,9 @@ class CategoricalPolicy(nn.Module):
 
     def __init__(self, obs_dim: int, n_actions: int, hidden_sizes=(64, 64), seed: int = 0):
         super().__init__()
-        torch.manual_seed(seed)
-        self.logits_net = mlp([obs_dim, *hidden_sizes, n_actions])
+        with torch.random.fork_rng(devices=[]):  # leave the global torch seed alone
+            torch.manual_seed(seed)
+            self.logits_net = mlp([obs_dim, *hidden_sizes, n_actions])
         self.generator = torch.Generator().manual_seed(seed)
 
     def distribution(self, obs: torch.Tensor) -> Categorical:
@@ -202,8 +204,9 @@ class GaussianPolicy(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden_sizes=(64, 64),
                  init_log_std: float = -0.5, seed: int = 0):
         super().__init__()
-        torch.manual_seed(seed)
-        self.mean_net = mlp([obs_dim, *hidden_sizes, act_dim])
+        with torch.random.fork_rng(devices=[]):  # leave the global torch seed alone
+            torch.manual_seed(seed)
+            self.mean_net = mlp([obs_dim, *hidden_sizes, act_dim])
         self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
         self.generator = torch.Generator().manual_seed(seed)
 
