@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from rlcourse.bridge import LoopbackBridge
 from rlcourse.checks import CheckError, check, names, run_check
 from rlcourse.reference import lab01_mdps as reference
 from tests.conftest import mutant_namespace
@@ -34,11 +35,35 @@ def test_reference_passes_for_20_seeds(name, hidden):
         assert verdict.n_cases > 0
 
 
-def first_failure(mutant, seed: int):
+ARG_NAMES = {"lab01.rollout": ("rollout",), "lab01.estimate_return": ("estimate_return",),
+             "lab01.categorical": ("Categorical",), "lab01.diag_gaussian": ("DiagGaussian",),
+             "lab01.cem": ("cross_entropy_method",)}
+
+
+def student_functions(namespace: dict, arg_names, mode: str):
+    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
+    if mode == "direct":
+        return tuple(namespace[a] for a in arg_names)
+    bridge = LoopbackBridge(namespace)
+    return tuple(bridge.function(a) for a in arg_names)
+
+
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_reference_passes_through_the_grader_bridge(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in (0, 1):
+        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+
+
+def first_failure(mutant, seed: int, mode: str = "direct"):
     namespace = mutant_namespace("lab01_mdps", mutant)
     for name, args in mutant.checks:
         for hidden in (False, True):
-            verdict = run_check(name, *(namespace[a] for a in args), seed=seed, hidden=hidden)
+            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
+                                hidden=hidden)
             if not verdict.passed:
                 return verdict
     return None
@@ -53,10 +78,11 @@ def test_catalogue_has_at_least_three_mistakes_per_exercise():
     assert min(per_test_cell.values()) >= 3, per_test_cell
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
+                                            (0, "bridge")])
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed):
-    verdict = first_failure(mutant, seed)
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
+    verdict = first_failure(mutant, seed, mode)
     assert verdict is not None, f"no check caught: {mutant.name}"
     assert mutant.message in verdict.message, verdict.message
 

@@ -15,6 +15,9 @@ import numpy as np
 from rlcourse.checks import call, fail, register
 from rlcourse.checks.lab01 import (
     CartPoleReturn,
+    ConstantPolicy,
+    LinearFeedbackPolicy,
+    TablePolicy,
     _as_pair,
     _compare,
     _result_fields,
@@ -33,34 +36,28 @@ def hidden_rollout(rollout, *, seed: int = 0) -> int:
     s = int(rng.integers(1000))
 
     # Continuous actions: a damping controller on InvertedPendulum-v5.
-    gains = np.array([0.0, -3.0, 0.0, -0.5])
-
-    def pendulum_policy(obs):
-        return np.clip(np.array([obs @ gains]), -3.0, 3.0)
-
+    pendulum_policy = LinearFeedbackPolicy([0.0, -3.0, 0.0, -0.5], -3.0, 3.0)
     traj = run_rollout(rollout, "InvertedPendulum-v5", pendulum_policy, "damping_policy", 30, s)
     if traj["actions"].shape != (traj["rewards"].shape[0], 1):
         fail(f"rollout(InvertedPendulum-v5, ...): actions should have shape (T, 1) for a Box "
              f"action space of shape (1,), got {traj['actions'].shape}")
 
     # No time limit of its own: only max_steps stops it.
-    def up(obs):
-        return 0
-
-    traj = run_rollout(rollout, "CliffWalking-v1", up, "always_up", 25, s, obs_shape=())
+    traj = run_rollout(rollout, "CliffWalking-v1", ConstantPolicy(0), "always_up", 25, s,
+                       obs_shape=())
     if traj["rewards"].shape[0] != 25 or not traj["truncated"][-1]:
         fail("rollout(CliffWalking-v1, always_up, max_steps=25) should stop after 25 steps with "
              "truncated[-1] True; only max_steps ends this episode")
 
     # The shortest episode.
-    traj = run_rollout(rollout, "CartPole-v1", lambda obs: 0, "push_left", 1, s)
+    traj = run_rollout(rollout, "CartPole-v1", ConstantPolicy(0), "push_left", 1, s)
     if traj["rewards"].shape[0] != 1 or not traj["truncated"][0]:
         fail("rollout(CartPole-v1, push_left, max_steps=1) should take exactly one step and mark "
              "it truncated")
 
     # A bigger lake, a random table policy.
     table = rng.integers(0, 4, size=64)
-    run_rollout(rollout, "FrozenLake-v1", lambda obs: int(table[int(obs)]), "random_table", 200,
+    run_rollout(rollout, "FrozenLake-v1", TablePolicy(table), "random_table", 200,
                 s, env_kwargs={"map_name": "8x8"}, obs_shape=())
     return 4
 
@@ -74,7 +71,7 @@ def hidden_estimate_return(estimate_return, *, seed: int = 0) -> int:
     env = make_env("FrozenLake-v1", is_slippery=False)
     describe = f"estimate_return(FrozenLake-v1 is_slippery=False, path_policy, 10, 100, seed={s})"
     try:
-        mean, stderr = _as_pair(call(estimate_return, env, lambda o: int(path[int(o)]), 10, 100, s,
+        mean, stderr = _as_pair(call(estimate_return, env, TablePolicy(path), 10, 100, s,
                                      describe=describe), describe)
     finally:
         env.close()
@@ -93,7 +90,7 @@ def hidden_estimate_return(estimate_return, *, seed: int = 0) -> int:
     describe = (f"estimate_return(FrozenLake-v1, table_policy, n_episodes={n_episodes}, "
                 f"max_steps={horizon}, seed={s})")
     try:
-        mean, stderr = _as_pair(call(estimate_return, env, lambda o: int(table[int(o)]),
+        mean, stderr = _as_pair(call(estimate_return, env, TablePolicy(table),
                                      n_episodes, horizon, s, describe=describe), describe)
     finally:
         env.close()
@@ -118,7 +115,8 @@ def hidden_categorical(Categorical, *, seed: int = 0) -> int:
     got = _tensor(call(dist.log_prob, actions, describe=describe), describe, (2, 3, 4))
     _compare(got, reference.log_prob(actions), describe, "", atol=1e-5)
     describe = "Categorical(float32 logits (2, 3, 4, 5)).sample(generator)"
-    draws = _tensor(call(dist.sample, generator=gen, describe=describe), describe, (2, 3, 4))
+    draws = _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
+                         describe=describe), describe, (2, 3, 4))
     if draws.min() < 0 or draws.max() > 4:
         fail(f"{describe} drew actions outside 0..4")
 
@@ -153,7 +151,8 @@ def hidden_diag_gaussian(DiagGaussian, *, seed: int = 0) -> int:
     _compare(_tensor(call(dist.entropy, describe=describe), describe, (2, 3)),
              reference.entropy(), describe, "", atol=1e-5)
     describe = f"{label}.sample(generator)"
-    _tensor(call(dist.sample, generator=gen, describe=describe), describe, (2, 3, 4))
+    _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed), describe=describe),
+            describe, (2, 3, 4))
 
     mean = torch.randn(3, generator=gen, dtype=torch.float64)
     log_std = torch.randn(3, generator=gen, dtype=torch.float64)

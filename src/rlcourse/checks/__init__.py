@@ -35,6 +35,7 @@ __all__ = [
     "call",
     "check",
     "fail",
+    "gradient",
     "register",
     "run_check",
 ]
@@ -115,6 +116,10 @@ def _short_traceback(exc: BaseException) -> str:
 def call(fn: Callable, *args, describe: str, **kwargs):
     """Call a student's function; turn any exception into a failure that names the call.
 
+    ``fn`` is either the function itself (in the student's notebook) or a
+    :class:`~rlcourse.bridge.RemoteCallable` (in the grader, where the function runs in the
+    student's kernel and only data comes back). Both fail the same way.
+
     Args:
         fn: the student's function.
         *args: positional arguments.
@@ -122,19 +127,55 @@ def call(fn: Callable, *args, describe: str, **kwargs):
             ``"rollout(env, policy, max_steps=50, seed=3)"``.
         **kwargs: keyword arguments.
     """
+    from rlcourse.bridge import BridgeError, StudentError
+
     try:
         return fn(*args, **kwargs)
     except CheckFailure:
         raise
     except NotImplementedError:
-        raise CheckFailure(
-            f"{describe} raised NotImplementedError: the exercise is not done yet. "
-            "Replace `raise NotImplementedError()` with your code, run that cell, then this one."
-        ) from None
+        raise CheckFailure(_NOT_DONE.format(describe=describe)) from None
+    except StudentError as exc:
+        if exc.type_name == "CheckFailure":
+            raise CheckFailure(exc.message) from None
+        if exc.type_name == "NotImplementedError":
+            raise CheckFailure(_NOT_DONE.format(describe=describe)) from None
+        if exc.type_name == "NameError" and "is not defined" in exc.message:
+            raise CheckFailure(
+                f"{describe}: {exc.message} in your notebook; did you delete or rename its "
+                "answer cell, or skip running it?"
+            ) from None
+        raise CheckFailure(f"{describe} raised {exc.type_name}: {exc.message}{exc.where}") from None
+    except BridgeError as exc:
+        raise CheckFailure(f"{describe}: its answer could not be read ({exc})") from None
     except Exception as exc:  # the student's code failed: say how and where
         raise CheckFailure(
             f"{describe} raised {type(exc).__name__}: {exc}{_short_traceback(exc)}"
         ) from None
+
+
+_NOT_DONE = ("{describe} raised NotImplementedError: the exercise is not done yet. "
+             "Replace `raise NotImplementedError()` with your code, run that cell, then this one.")
+
+
+def gradient(make: Callable, params: list, method: str, method_args: tuple,
+             describe: str) -> tuple:
+    """Autograd gradients of ``sum(make(*params).method(*method_args))`` w.r.t. ``params``.
+
+    Runs where the student's code runs: here in a notebook, in the kernel under the grader.
+    A parameter with no gradient path gives ``None``.
+    """
+    from rlcourse.bridge import RemoteCallable
+
+    if isinstance(make, RemoteCallable):
+        return call(make.gradient, tuple(params), method, tuple(method_args), describe=describe)
+    import torch
+
+    leaves = [p.detach().clone().requires_grad_(True) for p in params]
+    out = call(lambda: getattr(make(*leaves), method)(*method_args), describe=describe)
+    if not isinstance(out, torch.Tensor) or not out.requires_grad:
+        return (None,) * len(leaves)
+    return torch.autograd.grad(out.sum(), leaves, allow_unused=True)
 
 
 def _lab_of(name: str) -> str:

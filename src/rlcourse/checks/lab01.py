@@ -12,9 +12,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
+import gymnasium as gym
 import numpy as np
 
-from rlcourse.checks import call, fail, register
+from rlcourse.bridge import Portable
+from rlcourse.checks import call, fail, gradient, register
 
 # A hand-tuned linear controller that keeps CartPole's pole up for 500 steps from every start
 # we tried; used where a case needs an episode that is only ever cut off, never ended.
@@ -40,12 +42,57 @@ def frozen_lake_policy(obs: int) -> int:
     return int(FROZEN_LAKE_POLICY[int(obs)])
 
 
-class RecordingPolicy:
+class TablePolicy(Portable):
+    """A deterministic tabular policy: ``action = table[obs]``."""
+
+    def __init__(self, table):
+        self.table = np.asarray(table, dtype=np.int64)
+
+    def portable_args(self) -> dict:
+        return {"table": self.table}
+
+    def __call__(self, obs) -> int:
+        return int(self.table[int(obs)])
+
+
+class LinearFeedbackPolicy(Portable):
+    """A continuous controller ``action = clip([obs . gains], low, high)``, shape ``(1,)``."""
+
+    def __init__(self, gains, low: float, high: float):
+        self.gains = np.asarray(gains, dtype=np.float64)
+        self.low, self.high = float(low), float(high)
+
+    def portable_args(self) -> dict:
+        return {"gains": self.gains, "low": self.low, "high": self.high}
+
+    def __call__(self, obs) -> np.ndarray:
+        return np.clip(np.array([np.asarray(obs) @ self.gains]), self.low, self.high)
+
+
+class ConstantPolicy(Portable):
+    """Always the same discrete action."""
+
+    def __init__(self, action: int):
+        self.action = int(action)
+
+    def portable_args(self) -> dict:
+        return {"action": self.action}
+
+    def __call__(self, obs) -> int:
+        return self.action
+
+
+class RecordingPolicy(Portable):
     """Wraps a policy and records every observation it is shown."""
+
+    sync = ("seen",)
 
     def __init__(self, policy: Callable):
         self.policy = policy
         self.seen: list[np.ndarray] = []
+
+    def portable_args(self) -> dict:
+        return {"policy": self.policy}
 
     def __call__(self, obs):
         self.seen.append(np.array(obs, copy=True))
@@ -54,25 +101,29 @@ class RecordingPolicy:
 
 def make_env(env_id: str, **kwargs):
     """``gymnasium.make`` with the course's defaults."""
-    import gymnasium as gym
-
     return gym.make(env_id, **kwargs)
 
 
-def _seed_recording_env(env_id: str, **kwargs):
+class RecordSeeds(gym.Wrapper, Portable):
     """An env that logs the seed of every ``reset``, to check which episodes were run."""
-    import gymnasium as gym
 
-    class RecordSeeds(gym.Wrapper):
-        def __init__(self, env):
-            super().__init__(env)
-            self.reset_seeds: list[int | None] = []
+    sync = ("reset_seeds",)
 
-        def reset(self, *, seed=None, options=None):
-            self.reset_seeds.append(seed)
-            return self.env.reset(seed=seed, options=options)
+    def __init__(self, env_id: str, env_kwargs: dict | None = None):
+        super().__init__(make_env(env_id, **(env_kwargs or {})))
+        self.env_id, self.env_kwargs = env_id, dict(env_kwargs or {})
+        self.reset_seeds: list[int | None] = []
 
-    return RecordSeeds(make_env(env_id, **kwargs))
+    def portable_args(self) -> dict:
+        return {"env_id": self.env_id, "env_kwargs": self.env_kwargs}
+
+    def reset(self, *, seed=None, options=None):
+        self.reset_seeds.append(seed)
+        return self.env.reset(seed=seed, options=options)
+
+
+def _seed_recording_env(env_id: str, **kwargs):
+    return RecordSeeds(env_id, kwargs)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -448,26 +499,24 @@ def check_gradient(make_dist: Callable, params: list, names: list[str], actions,
     """Autograd of sum(log_prob(actions)) against central finite differences, per parameter."""
     import torch
 
-    leaves = [p.detach().clone().requires_grad_(True) for p in params]
-    logp = make_dist(*leaves).log_prob(actions)
-    if not isinstance(logp, torch.Tensor) or not logp.requires_grad:
+    grads = gradient(make_dist, params, "log_prob", (actions,), describe=f"{describe}.log_prob")
+    if all(g is None for g in grads):
         fail(
             f"{describe}: log_prob returned a tensor with no gradient path to "
             f"{' and '.join(names)}; don't .detach(), call .item() or go through numpy"
         )
-    grads = torch.autograd.grad(logp.sum(), leaves, allow_unused=True)
-    for i, (leaf, grad, name) in enumerate(zip(leaves, grads, names, strict=True)):
+    for i, (param, grad, name) in enumerate(zip(params, grads, names, strict=True)):
         if grad is None:
             fail(f"{describe}: log_prob does not depend on {name} through autograd")
 
         def total(x, i=i):
-            args = [p.detach() for p in leaves]
+            args = [p.detach() for p in params]
             args[i] = x
-            with torch.no_grad():
-                return make_dist(*args).log_prob(actions).sum()
+            dist = call(make_dist, *args, describe=describe)
+            return call(dist.log_prob, actions, describe=f"{describe}.log_prob(actions)").sum()
 
-        numeric = finite_difference_gradient(total, leaf.detach())
-        if not torch.allclose(grad, numeric, atol=1e-5, rtol=1e-4):
+        numeric = finite_difference_gradient(total, param.detach())
+        if not torch.allclose(grad.double(), numeric.double(), atol=1e-5, rtol=1e-4):
             fail(
                 f"{describe}: the gradient of log_prob with respect to {name} does not match "
                 f"finite differences {_first_mismatch(grad, numeric, 1e-5, 1e-4)}"
@@ -611,12 +660,17 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-class CountingQuadratic:
+class CountingQuadratic(Portable):
     """f(theta) = -||theta - c||^2, with a call counter; its maximum is at c."""
+
+    sync = ("calls",)
 
     def __init__(self, center: np.ndarray):
         self.center = np.asarray(center, dtype=np.float64)
         self.calls = 0
+
+    def portable_args(self) -> dict:
+        return {"center": self.center}
 
     def __call__(self, theta) -> float:
         self.calls += 1
@@ -627,14 +681,19 @@ class CountingQuadratic:
         return -float(np.sum((theta - self.center) ** 2))
 
 
-class CartPoleReturn:
+class CartPoleReturn(Portable):
     """The return of the linear policy ``a = [obs . w + b > 0]`` on one CartPole-v1 episode."""
+
+    sync = ("calls",)
 
     def __init__(self, seed: int, max_steps: int = 500):
         self.env = make_env("CartPole-v1")
         self.seed = seed
         self.max_steps = max_steps
         self.calls = 0
+
+    def portable_args(self) -> dict:
+        return {"seed": self.seed, "max_steps": self.max_steps}
 
     def episode(self, theta: np.ndarray, seed: int) -> float:
         theta = np.asarray(theta, dtype=np.float64)
