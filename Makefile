@@ -6,6 +6,7 @@
 #   make release          regenerate labs/ from solutions/ with nbgrader
 #   make export           regenerate src/rlcourse/reference/ from the solution notebooks
 #   make lectures         run every lecture notebook in full mode into build/lectures/
+#   make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]  grade a whole class
 
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -18,7 +19,7 @@ export MUJOCO_GL ?= egl
 # Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
 PIP := $(BIN)/python -m pip --disable-pip-version-check
 
-.PHONY: lab test release export lectures setup sysdeps clean help
+.PHONY: lab test release export lectures grade setup sysdeps clean help
 
 help:
 	@sed -n '1,12p' Makefile | sed 's/^# \{0,1\}//'
@@ -37,9 +38,18 @@ $(STAMP): requirements.txt pyproject.toml
 	@touch $(STAMP)
 	@echo "rlcourse is installed in $(VENV)"
 
-# Headless MuJoCo rendering needs EGL (Mesa). Installed from Debian where apt and root exist;
-# elsewhere, say what is missing and go on (only the videos need it).
+# Headless MuJoCo rendering needs EGL (Mesa); the grader's sandbox needs bubblewrap. Both are
+# installed from Debian where apt and root exist; elsewhere, say what is missing and go on
+# (only videos need EGL; without bubblewrap the grader falls back to rlimits and says so).
 sysdeps:
+	@if ! command -v bwrap >/dev/null; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing bubblewrap for the grader's sandbox (apt-get)"; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq bubblewrap >/dev/null; \
+	  else \
+	    echo "warning: bubblewrap not found; the grader will run kernels without a sandbox"; \
+	  fi; \
+	fi
 	@if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then \
 	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing EGL for headless MuJoCo rendering (apt-get)"; \
@@ -67,6 +77,11 @@ release: $(STAMP)
 
 export: $(STAMP)
 	$(BIN)/python -m rlcourse.export
+
+OUT ?= grading
+grade: $(STAMP)
+	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]"; exit 2; }
+	$(BIN)/rlcourse-grade batch $(LAB) $(SUBMISSIONS) --out $(OUT) $(if $(WORKERS),--workers $(WORKERS))
 
 lectures: $(STAMP)
 	@mkdir -p build/lectures

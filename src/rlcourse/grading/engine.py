@@ -222,7 +222,8 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
         if not isinstance(submission, dict) or not isinstance(submission.get("cells"), list):
             raise ValueError("it is JSON but not a notebook (no list of cells)")
     except (OSError, UnicodeDecodeError, ValueError) as exc:
-        result["error"] = f"could not read {path.name}: {exc}"
+        result["error"] = (f"{path.name} is not a readable notebook ({exc}); download it again "
+                           "from JupyterLab (File > Download) and resubmit")
         result["tests"] = zero_tests(result["error"])
         return result
 

@@ -186,13 +186,18 @@ class SandboxedKernel:
         env.setdefault("MUJOCO_GL", "egl")
         if self._bwrap and os.geteuid() == 0:
             os.chmod(self.workdir, 0o777)  # the unprivileged kernel writes here
-        km.start_kernel(env=env, cwd=str(self.workdir))
+        self._log = open(self.workdir.parent / "kernel.log", "ab")  # the launcher's own chatter
+        km.start_kernel(env=env, cwd=str(self.workdir), stdout=self._log, stderr=self._log)
         kc = km.client()
         kc.start_channels()
         kc.wait_for_ready(timeout=60)
         self.km, self.kc = km, kc
 
     def shutdown(self) -> None:
+        log = getattr(self, "_log", None)
+        if log is not None:
+            log.close()
+            self._log = None
         if self.kc is not None:
             self.kc.stop_channels()
             self.kc = None
