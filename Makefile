@@ -7,6 +7,7 @@
 #   make export           regenerate src/rlcourse/reference/ from the solution notebooks
 #   make lectures         run every lecture notebook in full mode into build/lectures/
 #   make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]  grade a whole class
+#   make gradescope LAB=lab01   build/gradescope/<lab>.zip, an uploadable Gradescope autograder
 
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -19,7 +20,7 @@ export MUJOCO_GL ?= egl
 # Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
 PIP := $(BIN)/python -m pip --disable-pip-version-check
 
-.PHONY: lab test release export lectures grade setup sysdeps clean help
+.PHONY: lab test release export lectures grade gradescope setup sysdeps clean help
 
 help:
 	@sed -n '1,12p' Makefile | sed 's/^# \{0,1\}//'
@@ -82,6 +83,20 @@ OUT ?= grading
 grade: $(STAMP)
 	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]"; exit 2; }
 	$(BIN)/rlcourse-grade batch $(LAB) $(SUBMISSIONS) --out $(OUT) $(if $(WORKERS),--workers $(WORKERS))
+
+# The bundle holds the package, the lab's source and release, the hidden checks and the pins;
+# setup.sh builds the same venv on Gradescope, run_autograder grades one submission.
+gradescope: $(STAMP)
+	@test -n "$(LAB)" || { echo "usage: make gradescope LAB=lab01"; exit 2; }
+	@lab=$$($(BIN)/python -c "from rlcourse.grading.engine import find_lab; print(find_lab('$(LAB)'))") && \
+	stage=build/gradescope/$$lab && rm -rf $$stage && mkdir -p $$stage/source/solutions $$stage/source/labs && \
+	cp autograder/gradescope/setup.sh autograder/gradescope/run_autograder $$stage/ && \
+	cp -r src autograder requirements.txt pyproject.toml README.md $$stage/source/ && \
+	cp -r solutions/$$lab $$stage/source/solutions/ && cp -r labs/$$lab $$stage/source/labs/ && \
+	echo $$lab > $$stage/source/LAB && \
+	find $$stage \( -name __pycache__ -o -name "*.egg-info" \) -prune -exec rm -rf {} + && \
+	rm -f build/gradescope/$$lab.zip && (cd $$stage && $(CURDIR)/$(BIN)/python -m zipfile -c ../$$lab.zip setup.sh run_autograder source) && \
+	echo "build/gradescope/$$lab.zip: upload it as the autograder of $$lab on Gradescope"
 
 lectures: $(STAMP)
 	@mkdir -p build/lectures

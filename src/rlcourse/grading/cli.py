@@ -113,6 +113,8 @@ def main(argv: list[str] | None = None) -> int:
     one.add_argument("--lab", required=True)
     one.add_argument("--out", type=Path, required=True)
     one.add_argument("--student", default=None)
+    one.add_argument("--gradescope", type=Path, default=None,
+                     help="also write Gradescope's results.json here")
     batch = sub.add_parser("batch", help="grade a class in parallel and write every export")
     batch.add_argument("lab")
     batch.add_argument("submissions", type=Path)
@@ -132,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
             result = grade_notebook(args.notebook, args.lab, args.student or args.notebook.stem,
                                     limits=limits, sandbox=sandbox, fast=not args.full)
             exports._atomic_write(args.out, json.dumps(result, indent=1))
+            if args.gradescope:
+                exports._atomic_write(args.gradescope,
+                                      json.dumps(exports.gradescope_json(result), indent=1))
             print(f"{result['student']}: {result['error'] or ''}"
                   f"{result['score']:g}/{result['max_score']:g} -> {args.out}")
             if result["isolation"] != "bubblewrap":

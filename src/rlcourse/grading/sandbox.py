@@ -42,7 +42,7 @@ class Limits:
     """
 
     memory_bytes: int = 3 * 1024**3
-    processes: int = 256
+    processes: int = 512
     file_bytes: int = 64 * 1024**2
     output_bytes: int = 64 * 1024
     cell_seconds: float = 300.0
@@ -125,9 +125,11 @@ class SandboxedKernel:
         if not self._bwrap:
             return inner
         if os.geteuid() == 0 and shutil.which("setpriv"):
-            # Drop to nobody inside the sandbox: RLIMIT_NPROC then counts only its processes.
-            inner = [shutil.which("setpriv"), "--reuid=65534", "--regid=65534", "--clear-groups",
-                     "--inh-caps=-all", *inner]
+            # Drop to an unprivileged uid of its own inside the sandbox: RLIMIT_NPROC then
+            # counts only this kernel's processes, so a fork bomb cannot starve its neighbours.
+            uid = 60000 + (os.getpid() * 7 + id(self)) % 5000
+            inner = [shutil.which("setpriv"), f"--reuid={uid}", f"--regid={uid}",
+                     "--clear-groups", "--inh-caps=-all", *inner]
         argv = [shutil.which("bwrap"), "--ro-bind", "/", "/", "--dev", "/dev", "--proc", "/proc",
                 "--perms", "1777", "--tmpfs", "/tmp", "--perms", "1777", "--tmpfs", "/dev/shm",
                 "--unshare-net", "--unshare-pid", "--unshare-ipc", "--unshare-uts",

@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Gradescope runs this once when it builds the autograder image (Ubuntu, as root).
+set -euo pipefail
+ROOT="${AUTOGRADER_ROOT:-/autograder}"
+cd "$ROOT/source"
+apt-get update -qq
+DEBIAN_FRONTEND=noninteractive apt-get install -y -qq software-properties-common bubblewrap \
+  libegl1 libegl-mesa0 libgl1-mesa-dri >/dev/null
+if ! command -v python3.11 >/dev/null; then
+  add-apt-repository -y ppa:deadsnakes/ppa
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3.11 python3.11-venv >/dev/null
+fi
+python3.11 -m venv .venv
+.venv/bin/python -m pip install --quiet --upgrade pip
+.venv/bin/python -m pip install --quiet -r requirements.txt
+.venv/bin/python -m pip install --quiet --no-deps -e .

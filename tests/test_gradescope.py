@@ -1,0 +1,67 @@
+"""`make gradescope` builds an autograder bundle whose run_autograder writes results.json,
+tested against a fake /autograder tree."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import zipfile
+
+import pytest
+
+from tests.conftest import REPO, lab_path, solution_path
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def bundle(tmp_path_factory):
+    result = subprocess.run(["make", "--no-print-directory", "gradescope", "LAB=lab01"], cwd=REPO,
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    path = REPO / "build" / "gradescope" / "lab01_mdps.zip"
+    with zipfile.ZipFile(path) as z:
+        names = z.namelist()
+    assert {"setup.sh", "run_autograder", "source/LAB", "source/requirements.txt"} <= set(names)
+    assert "source/solutions/lab01_mdps/lab01_mdps.ipynb" in names
+    assert "source/autograder/hidden_checks/lab01.py" in names
+    assert not any("egg-info" in n or "__pycache__" in n for n in names)
+    return path
+
+
+def run_autograder(bundle, tmp_path, submission: bytes | None) -> dict:
+    root = tmp_path / "autograder"
+    with zipfile.ZipFile(bundle) as z:
+        z.extractall(root)
+    os.chmod(root / "run_autograder", 0o755)
+    (root / "submission").mkdir()
+    if submission is not None:
+        (root / "submission" / "lab01_mdps.ipynb").write_bytes(submission)
+    env = {**os.environ, "AUTOGRADER_ROOT": str(root), "RLCOURSE_PYTHON": sys.executable}
+    done = subprocess.run([str(root / "run_autograder")], env=env, capture_output=True,
+                          text=True, timeout=900)
+    assert done.returncode == 0, done.stdout + done.stderr
+    return json.loads((root / "results" / "results.json").read_text())
+
+
+def test_the_bundle_grades_the_solution_full_marks(bundle, tmp_path):
+    results = run_autograder(bundle, tmp_path, solution_path("lab01_mdps").read_bytes())
+    assert results["score"] == 10.0
+    assert [t["name"] for t in results["tests"]] == ["check_rollout", "check_estimate_return",
+                                                     "check_distributions", "check_cem"]
+    assert all(t["score"] == t["max_score"] for t in results["tests"])
+
+
+def test_the_bundle_grades_the_blank_lab_zero_and_explains(bundle, tmp_path):
+    results = run_autograder(bundle, tmp_path, lab_path("lab01_mdps").read_bytes())
+    assert results["score"] == 0.0
+    assert all("NotImplementedError" in t["output"] for t in results["tests"])
+
+
+def test_a_submission_without_a_notebook_gets_a_message(bundle, tmp_path):
+    results = run_autograder(bundle, tmp_path, None)
+    assert results["score"] == 0 and "No .ipynb file" in results["output"]
+    shutil.rmtree(tmp_path / "autograder")
