@@ -238,12 +238,11 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     result["flags"] = integrity_flags(answers, lab)
 
     limits = limits or Limits()
-    hidden_paths = [root / "solutions", root / "autograder", root / "tests",
-                    root / "src" / "rlcourse" / "reference" / f"{lab}.py", *(hide or [])]
+    hidden_paths, shown = sandbox_paths(root, lab, hide or [])
     env = {"RLCOURSE_FAST": "1" if fast else "0", "PYTHONDONTWRITEBYTECODE": "1"}
     with tempfile.TemporaryDirectory(prefix="rlcourse-grade-") as tmp:
         work = Path(tmp) / "work"
-        kernel = SandboxedKernel(work, hidden_paths, limits, env, sandbox)
+        kernel = SandboxedKernel(work, hidden_paths, limits, env, sandbox, show=shown)
         result["isolation"] = kernel.isolation
         deadline = started + limits.notebook_seconds
         ran: list[str] = []
@@ -301,8 +300,29 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     return result
 
 
+def sandbox_paths(root: Path, lab: str, extra: list[Path]) -> tuple[list[Path], list[Path]]:
+    """What a kernel grading ``lab`` must not see, and what it must see inside that.
+
+    The whole course checkout is hidden (solutions, hidden checks, tests, builds, any copy of
+    them inside it); only the package source, and the venv if it lives there, come back, less
+    this lab's reference module and its compiled copies.
+    """
+    import sys
+
+    import rlcourse
+
+    package_src = Path(rlcourse.__file__).resolve().parents[1]
+    reference = Path(rlcourse.__file__).resolve().parent / "reference"
+    hidden = [Path(root).resolve(), reference / f"{lab}.py", reference / "__pycache__", *extra]
+    return hidden, [package_src, Path(sys.prefix).resolve()]
+
+
 def _restart(kernel: SandboxedKernel, ran: list[str]) -> None:
     """Start a fresh kernel and replay the cells that ran before, so grading can go on."""
-    kernel.start()
+    try:
+        kernel.start()
+    except RuntimeError:  # what the last kernel left behind may still be dying: once more
+        time.sleep(2)
+        kernel.start()
     for code in ran:
         kernel.execute(code)

@@ -61,6 +61,17 @@ class CellResult:
     displays: list[dict] = field(default_factory=list)
 
 
+def folders_to_hidden(path: Path, hidden: list[Path]) -> list[str]:
+    """bwrap arguments that recreate, traversable, the folders between a hidden folder and
+    ``path`` (which is bound back inside it)."""
+    out = []
+    for top in hidden:
+        if top in path.parents:
+            for parent in reversed(path.relative_to(top).parents[:-1]):
+                out += ["--perms", "0755", "--dir", str(top / parent)]
+    return out
+
+
 def bubblewrap_available() -> bool:
     """True when ``bwrap`` exists and can start a sandbox here."""
     bwrap = shutil.which("bwrap")
@@ -99,8 +110,10 @@ class SandboxedKernel:
     """
 
     def __init__(self, workdir: Path, hide: list[Path], limits: Limits | None = None,
-                 env: dict[str, str] | None = None, sandbox: str = "auto"):
+                 env: dict[str, str] | None = None, sandbox: str = "auto",
+                 show: list[Path] | None = None):
         self.workdir = Path(workdir).resolve()
+        self.show = [Path(p).resolve() for p in (show or [])]
         self.workdir.mkdir(parents=True, exist_ok=True)
         self.hide = [Path(p).resolve() for p in hide]
         self.limits = limits or Limits()
@@ -127,7 +140,8 @@ class SandboxedKernel:
         if os.geteuid() == 0 and shutil.which("setpriv"):
             # Drop to an unprivileged uid of its own inside the sandbox: RLIMIT_NPROC then
             # counts only this kernel's processes, so a fork bomb cannot starve its neighbours.
-            uid = 60000 + (os.getpid() * 7 + id(self)) % 5000
+            self._starts = getattr(self, "_starts", 0) + 1
+            uid = 60000 + (os.getpid() * 31 + id(self) // 16 + self._starts * 7919) % 5000
             inner = [shutil.which("setpriv"), f"--reuid={uid}", f"--regid={uid}",
                      "--clear-groups", "--inh-caps=-all", *inner]
         argv = [shutil.which("bwrap"), "--ro-bind", "/", "/", "--dev", "/dev", "--proc", "/proc",
@@ -161,10 +175,19 @@ class SandboxedKernel:
         for path in sorted(needed):
             if any(top in path.parents for top in private):
                 argv += [*folders_to(path), "--ro-bind", str(path), str(path)]
+        # Hidden folders become empty; then what must stay visible inside them is bound back
+        # (the package source inside a hidden course checkout, the venv); then hidden files
+        # inside those become a module that refuses to import.
         for path in self.hide:
             if path.is_dir():
                 argv += ["--tmpfs", str(path)]
-            elif path.exists():
+        for path in self.show:
+            if path.exists() and any(h in path.parents for h in self.hide if h.is_dir()):
+                argv += [*folders_to_hidden(path, self.hide), "--ro-bind", str(path), str(path)]
+        for path in self.hide:
+            if path.is_dir() and any(s in path.parents for s in self.show):
+                argv += ["--tmpfs", str(path)]
+            elif path.is_file():
                 argv += ["--ro-bind", str(self._stub()), str(path)]
         argv += [*folders_to(self.workdir),
                  "--bind", str(self.workdir), str(self.workdir), "--chdir", str(self.workdir),
