@@ -20,6 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rlcourse.bridge import Portable
+
 __all__ = ["TabularMDP"]
 
 
@@ -31,7 +33,7 @@ def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class TabularMDP:
+class TabularMDP(Portable):
     """A finite MDP ``(S, A, P, R, gamma, mu)`` with terminal states.
 
     Args:
@@ -96,6 +98,11 @@ class TabularMDP:
             value.setflags(write=False)
             object.__setattr__(self, name, value)
         object.__setattr__(self, "gamma", float(self.gamma))
+
+    def portable_args(self) -> dict:
+        """Rebuilds the same MDP on the other side of the grader's bridge."""
+        return {"P": self.P, "R": self.R, "gamma": self.gamma, "terminal": self.terminal,
+                "initial": self.initial, "name": self.name}
 
     @property
     def n_states(self) -> int:
