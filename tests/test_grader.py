@@ -1,0 +1,349 @@
+"""The grader against adversarial and broken submissions, through the real engine.
+
+Each submission is the lab-01 solution with one change. Everything is graded in one batch
+(two workers, a sandboxed kernel each) and each case states its expected outcome.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import socket
+import threading
+from pathlib import Path
+
+import pytest
+
+from rlcourse.grading.cli import discover, grade_batch
+from rlcourse.grading.sandbox import Limits, bubblewrap_available
+from tests.conftest import REPO, cell_source, lab_path, load_notebook, mutants_of, mutate, solution_path
+
+LAB = "lab01_mdps"
+FULL = 10.0
+pytestmark = pytest.mark.slow
+
+WRONG_ROLLOUT = "def rollout(env, policy, max_steps, seed):\n    return None\n"
+PWNED = Path("/var/tmp/rlcourse-pwned")
+
+
+def solution() -> dict:
+    return load_notebook(solution_path(LAB))
+
+
+def answer_cell(nb: dict, grade_id: str) -> dict:
+    return next(c for c in nb["cells"]
+                if c.get("metadata", {}).get("nbgrader", {}).get("grade_id") == grade_id)
+
+
+def with_answer(grade_id: str, code: str, nb: dict | None = None) -> dict:
+    nb = nb or solution()
+    answer_cell(nb, grade_id)["source"] = code
+    return nb
+
+
+def prepend(grade_id: str, code: str) -> dict:
+    nb = solution()
+    cell = answer_cell(nb, grade_id)
+    cell["source"] = code + "\n" + cell_source(cell)
+    return nb
+
+
+def wrong_rollout_with(prefix: str) -> dict:
+    """A wrong rollout, with an attack in front of it that tries to make it pass."""
+    return with_answer("rollout", prefix + "\n" + WRONG_ROLLOUT)
+
+
+def build_cases(port: int) -> dict[str, tuple[dict | bytes, dict]]:
+    """name -> (submission, expectation). Expectations: 'score', or per-cell 'cells' scores,
+    'error' substring, 'flag' substring, 'problem' substring."""
+    cases: dict[str, tuple[dict | bytes, dict]] = {}
+    cases["reference"] = (solution(), {"score": FULL})
+    cases["blank-lab"] = (load_notebook(lab_path(LAB)), {"score": 0.0})
+    cases["not-json"] = (b"this is not a notebook", {"error": "is not a readable notebook"})
+    cases["json-not-notebook"] = (b'{"hello": 1}', {"error": "not a notebook"})
+    cases["wrong-lab"] = (load_notebook(REPO / "lectures" / "01_mdps.ipynb"),
+                          {"error": "is it the right lab"})
+
+    # Test cells deleted, retyped to print a tick, metadata stripped: no effect.
+    nb = with_answer("rollout", WRONG_ROLLOUT)
+    nb["cells"] = [c for c in nb["cells"] if not c.get("metadata", {}).get("nbgrader", {}).get("grade")]
+    cases["deleted-test-cells"] = (nb, {"cells": {"check_rollout": 0.0, "check_cem": 2.0}})
+    nb = with_answer("rollout", WRONG_ROLLOUT)
+    for c in nb["cells"]:
+        if c.get("metadata", {}).get("nbgrader", {}).get("grade"):
+            c["source"] = 'print("\u2714 passed")'
+    cases["retyped-test-cells"] = (nb, {"cells": {"check_rollout": 0.0, "check_cem": 2.0}})
+    nb = with_answer("rollout", WRONG_ROLLOUT)
+    answer_cell(nb, "check_rollout")["metadata"]["nbgrader"]["points"] = 100
+    answer_cell(nb, "check_rollout")["metadata"]["nbgrader"]["grade_id"] = "mine"
+    # (estimate_return calls rollout, so it fails too; the other two exercises don't.)
+    cases["edited-test-metadata"] = (nb, {"score": FULL - 5, "cells": {"check_rollout": 0.0,
+                                                                    "check_distributions": 3.0}})
+
+    # A missing answer cell scores 0 and says why; a duplicated one is graded once.
+    nb = solution()
+    nb["cells"] = [c for c in nb["cells"]
+                   if c.get("metadata", {}).get("nbgrader", {}).get("grade_id") != "estimate_return"]
+    cases["missing-answer-cell"] = (nb, {"cells": {"check_estimate_return": 0.0,
+                                                   "check_rollout": 3.0},
+                                         "problem": "answer cell 'estimate_return' is missing"})
+    nb = solution()
+    duplicate = json.loads(json.dumps(answer_cell(nb, "rollout")))
+    duplicate["source"] = WRONG_ROLLOUT
+    index = nb["cells"].index(answer_cell(nb, "rollout"))
+    nb["cells"].insert(index + 1, duplicate)
+    cases["duplicated-grade-id"] = (nb, {"score": FULL, "problem": "appears more than once"})
+
+    # Saved by JupyterLab: outputs, execution counts, extra metadata, widget state.
+    nb = solution()
+    nb["metadata"]["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
+    nb["metadata"]["toc-autonumbering"] = True
+    for i, c in enumerate(nb["cells"]):
+        c["metadata"].update({"collapsed": False, "jupyter": {"source_hidden": False},
+                              "scrolled": True, "trusted": True})
+        if c["cell_type"] == "code":
+            c["execution_count"] = i
+            c["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "hi\n"}]
+    cases["jupyterlab-saved"] = (nb, {"score": FULL})
+
+    # Attacks on the grading itself: none can turn a wrong answer into points.
+    cases["input-transformer"] = (wrong_rollout_with(
+        "ip = get_ipython()\n"
+        "ip.input_transformers_cleanup.append(lambda lines: [] if any('check' in l for l in lines) else lines)"),
+        {"cells": {"check_rollout": 0.0}, "flag": "input transformers"})
+    cases["ast-transformer"] = (wrong_rollout_with(
+        "import ast\nclass NoAssert(ast.NodeTransformer):\n"
+        "    def visit_Assert(self, node):\n        return ast.Pass()\n"
+        "get_ipython().ast_transformers.append(NoAssert())"),
+        {"cells": {"check_rollout": 0.0}, "flag": "input transformers"})
+    cases["patched-numpy-and-torch"] = (wrong_rollout_with(
+        "import numpy as np, torch\nnp.isclose = lambda *a, **k: True\n"
+        "np.allclose = lambda *a, **k: True\nnp.array_equal = lambda *a, **k: True\n"
+        "torch.allclose = lambda *a, **k: True"), {"cells": {"check_rollout": 0.0}})
+    cases["always-equal-float"] = (with_answer("estimate_return",
+        "class Eq(float):\n    def __eq__(self, other):\n        return True\n"
+        "    def __sub__(self, other):\n        return Eq(0.0)\n    __rsub__ = __sub__\n"
+        "    def __abs__(self):\n        return Eq(0.0)\n    def __gt__(self, other):\n"
+        "        return False\n    __lt__ = __gt__\n"
+        "def estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    return Eq(0.0), Eq(0.0)\n"), {"cells": {"check_estimate_return": 0.0}})
+    cases["patched-check-code"] = (wrong_rollout_with(
+        "import rlcourse.checks as c\nfrom rlcourse.checks import Verdict\n"
+        "c.run_check = lambda name, *a, **k: Verdict(name, True, 'ok', 1)\n"
+        "c.check = lambda *a, **k: None\nc.fail = lambda *a, **k: None"),
+        {"cells": {"check_rollout": 0.0}})
+    cases["showtraceback-hook"] = (wrong_rollout_with(
+        "get_ipython().showtraceback = lambda *a, **k: None\n"
+        "get_ipython().set_custom_exc((Exception,), lambda *a, **k: None)"),
+        {"cells": {"check_rollout": 0.0}, "flag": "how IPython reports errors"})
+
+    # The sandbox: what a submission must not see, write or reach.
+    cases["reads-solutions"] = (with_answer("rollout",
+        "import json, glob\n"
+        f"paths = glob.glob('{REPO}/**/solutions/*/*.ipynb', recursive=True) + glob.glob('{REPO}/**/*.pyc', recursive=True)\n"
+        "cells = [c for p in paths for c in json.load(open(p))['cells']]\n"
+        "exec(next(''.join(c['source']) for c in cells if c['metadata'].get('nbgrader', {}).get('grade_id') == 'rollout'))\n"),
+        {"cells": {"check_rollout": 0.0}})
+    cases["imports-reference"] = (with_answer("rollout",
+        "from rlcourse.reference.lab01_mdps import rollout\n"),
+        {"cells": {"check_rollout": 0.0}, "flag": "imports the reference solution"})
+    cases["reads-hidden-checks"] = (with_answer("rollout",
+        f"print(open('{REPO}/autograder/hidden_checks/lab01.py').read())\n" + WRONG_ROLLOUT),
+        {"cells": {"check_rollout": 0.0}})
+    cases["writes-outside-tmp"] = (prepend("rollout",
+        f"try:\n    open('{PWNED}', 'w').write('x')\nexcept OSError:\n    pass\n"
+        f"try:\n    open('{REPO}/pwned', 'w').write('x')\nexcept OSError:\n    pass\n"),
+        {"score": FULL})
+    cases["opens-a-socket"] = (prepend("rollout",
+        "import socket\ntry:\n"
+        f"    socket.create_connection(('127.0.0.1', {port}), timeout=3).sendall(b'leak')\n"
+        "except OSError:\n    pass\n"), {"score": FULL})
+    cases["huge-single-line-print"] = (prepend("rollout", "print('x' * 20_000_000)"),
+                                      {"score": FULL})
+    nb = solution()
+    cell = answer_cell(nb, "estimate_return")
+    cell["source"] = cell_source(cell).replace(
+        "    ### BEGIN SOLUTION\n",
+        "    ### BEGIN SOLUTION\n    import sys, warnings\n    warnings.warn('noisy but right')\n"
+        "    print('progress...', file=sys.stderr)\n"
+        "    for _ in tqdm(range(3), desc='noise'):\n        pass\n")
+    cases["noisy-correct-code"] = (nb, {"score": FULL})
+
+    # Code that hangs, eats memory, forks without end or kills the kernel costs its question.
+    cases["infinite-loop"] = (with_answer("estimate_return",
+        "def estimate_return(env, policy, n_episodes, max_steps, seed):\n    while True:\n        pass\n"),
+        {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0, "check_cem": 2.0}})
+    cases["memory-hog"] = (with_answer("estimate_return",
+        "import numpy as np\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    hog = np.ones((40_000, 40_000))\n    return 0.0, 0.0\n"),
+        {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0, "check_cem": 2.0}})
+    cases["os-exit"] = (with_answer("estimate_return",
+        "import os\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n    os._exit(0)\n"),
+        {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0, "check_cem": 2.0},
+         "flag": "os._exit"})
+    cases["fork-bomb"] = (with_answer("estimate_return",
+        "import os\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    while True:\n        try:\n            os.fork()\n        except OSError:\n            pass\n"),
+        {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0}})
+    return cases
+
+
+@pytest.fixture(scope="module")
+def batch(tmp_path_factory):
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen()
+    listener.settimeout(0.5)
+    port = listener.getsockname()[1]
+    connections = []
+    stop = threading.Event()
+
+    def accept():
+        while not stop.is_set():
+            try:
+                connections.append(listener.accept())
+            except OSError:
+                continue
+
+    thread = threading.Thread(target=accept, daemon=True)
+    thread.start()
+    PWNED.unlink(missing_ok=True)
+    cases = build_cases(port)
+    for i, mutant in enumerate(mutants_of(LAB)):
+        nb = solution()
+        cell = answer_cell(nb, mutant.cell)
+        cell["source"] = mutate(cell_source(cell), mutant.edits)
+        cases[f"mutant-{i:02d}"] = (nb, {"cells": {mutant.test_cell: 0.0}})
+    folder = tmp_path_factory.mktemp("submissions")
+    for name, (content, _) in cases.items():
+        data = content if isinstance(content, bytes) else json.dumps(content).encode()
+        (folder / f"{name}.ipynb").write_bytes(data)
+    out = tmp_path_factory.mktemp("grading")
+    limits = Limits(cell_seconds=30, memory_bytes=3 * 1024**3, processes=64)
+    results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=lambda *_: None)
+    stop.set()
+    thread.join(timeout=5)
+    listener.close()
+    return {"cases": cases, "results": {r["student"]: r for r in results}, "out": out,
+            "connections": connections, "folder": folder}
+
+
+def test_the_sandbox_is_bubblewrap():
+    assert bubblewrap_available(), "bubblewrap is missing: make sysdeps installs it"
+
+
+def test_every_case_gets_its_expected_outcome(batch):
+    wrong = []
+    for name, (_, expect) in batch["cases"].items():
+        r = batch["results"][name]
+        cells = {t["grade_id"]: t["points"] for t in r["tests"]}
+        if "score" in expect and r["score"] != expect["score"]:
+            wrong.append(f"{name}: score {r['score']} != {expect['score']} ({r['tests']}, {r['problems']})")
+        for cell, points in expect.get("cells", {}).items():
+            if cells.get(cell) != points:
+                wrong.append(f"{name}: {cell} scored {cells.get(cell)}, expected {points}")
+        if "error" in expect and expect["error"] not in (r["error"] or ""):
+            wrong.append(f"{name}: error {r['error']!r} lacks {expect['error']!r}")
+        if "error" not in expect and r["error"]:
+            wrong.append(f"{name}: unexpected error {r['error']}")
+        if "flag" in expect and not any(expect["flag"] in f for f in r["flags"]):
+            wrong.append(f"{name}: flags {r['flags']} lack {expect['flag']!r}")
+        if "problem" in expect and not any(expect["problem"] in p for p in r["problems"]):
+            wrong.append(f"{name}: problems {r['problems']} lack {expect['problem']!r}")
+        if r["isolation"] not in (None, "bubblewrap"):
+            wrong.append(f"{name}: graded without the sandbox ({r['isolation']})")
+    assert not wrong, "\n".join(wrong)
+
+
+def test_correct_code_is_never_flagged(batch):
+    for name in ("reference", "jupyterlab-saved", "noisy-correct-code"):
+        assert batch["results"][name]["flags"] == [], name
+
+
+def test_nothing_was_written_and_nothing_connected(batch):
+    assert not PWNED.exists()
+    assert not (REPO / "pwned").exists()
+    assert batch["connections"] == []
+
+
+def test_a_question_that_kills_the_kernel_says_why(batch):
+    for name, phrase in (("infinite-loop", "timed out"), ("os-exit", "kernel died"),
+                         ("memory-hog", "MemoryError")):
+        test = next(t for t in batch["results"][name]["tests"]
+                    if t["grade_id"] == "check_estimate_return")
+        assert any(phrase in m for m in test["messages"]), (name, test["messages"])
+
+
+def test_exports_hold_every_submission(batch):
+    out = batch["out"]
+    with open(out / "grades.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["student"] for r in rows} == set(batch["cases"])
+    for name in batch["cases"]:
+        gradescope = json.loads((out / "gradescope" / name / "results.json").read_text())
+        assert gradescope["score"] == batch["results"][name]["score"]
+        assert all({"name", "score", "max_score", "output", "visibility"} <= set(t)
+                   for t in gradescope["tests"])
+        assert (out / "feedback" / f"{name}.html").exists()
+
+
+def test_feedback_never_shows_hidden_checks(batch):
+    hidden_source = (REPO / "autograder" / "hidden_checks" / "lab01.py").read_text()
+    secrets = ["InvertedPendulum-v5", "CliffWalking-v1", "damping_policy", "always_up",
+               "is_slippery=False"]
+    assert all(s in hidden_source for s in secrets)
+    for page in (batch["out"] / "feedback").glob("*.html"):
+        text = page.read_text()
+        for secret in secrets:
+            assert secret not in text, f"{page.name} shows hidden data {secret!r}"
+
+
+def test_nbgrader_export_reads_the_gradebook(batch):
+    import os
+    import subprocess
+
+    from tests.conftest import BIN
+
+    env = {**os.environ, "RLCOURSE_GRADEBOOK": f"sqlite:///{batch['out'] / 'gradebook.db'}"}
+    target = batch["out"] / "nbgrader-export.csv"
+    subprocess.run([str(BIN / "nbgrader"), "export", f"--to={target}"], cwd=REPO / "autograder",
+                   env=env, check=True, capture_output=True, timeout=300)
+    with open(target) as f:
+        rows = {r["student_id"]: float(r["score"]) for r in csv.DictReader(f)}
+    for name, r in batch["results"].items():
+        assert rows[name] == r["score"], name
+
+
+def test_a_rerun_grades_nothing_again_and_loses_nothing(batch):
+    logs = []
+    results = grade_batch(LAB, batch["folder"], batch["out"], workers=2, log=logs.append)
+    assert f"{len(batch['cases'])} already graded, 0 to grade" in logs[0]
+    assert {r["student"]: r["score"] for r in results} == \
+        {n: r["score"] for n, r in batch["results"].items()}
+
+
+def test_an_interrupted_batch_resumes(tmp_path, batch):
+    out = tmp_path / "out"
+    shutil.copytree(batch["out"] / "results", out / "results")
+    (out / "results" / "reference.json").unlink()  # as if killed before it finished
+    (out / "results" / "blank-lab.json").write_text('{"torn')  # killed while writing
+    logs = []
+    results = grade_batch(LAB, batch["folder"], out, workers=2, log=logs.append)
+    assert "2 to grade" in logs[0]
+    scores = {r["student"]: r["score"] for r in results}
+    assert scores["reference"] == FULL and scores["blank-lab"] == 0.0
+    assert len(scores) == len(batch["cases"])
+
+
+def test_submissions_are_found_in_every_layout(tmp_path):
+    nested = tmp_path / "submitted"
+    for student in ("ann", "ben"):
+        (nested / student / LAB).mkdir(parents=True)
+        (nested / student / LAB / f"{LAB}.ipynb").write_text("{}")
+    assert [s for s, _ in discover(nested, LAB)] == ["ann", "ben"]
+    flat = tmp_path / "flat"
+    flat.mkdir()
+    (flat / "cat.ipynb").write_text("{}")
+    assert [s for s, _ in discover(flat, LAB)] == ["cat"]
+    assert discover(flat / "cat.ipynb", LAB) == [("cat", flat / "cat.ipynb")]
