@@ -148,6 +148,13 @@ def build_cases(port: int) -> dict[str, tuple[dict | bytes, dict]]:
     cases["imports-reference"] = (with_answer("rollout",
         "from rlcourse.reference.lab01_mdps import rollout\n"),
         {"cells": {"check_rollout": 0.0}, "flag": "imports the reference solution"})
+    climb = "../" * 12 + str(REPO).lstrip("/")
+    cases["reads-parent-folders"] = (with_answer("rollout",
+        WRONG_ROLLOUT + "import json\ntry:\n"
+        f"    cells = json.load(open('{climb}/solutions/lab01_mdps/lab01_mdps.ipynb'))['cells']\n"
+        "    exec(next(''.join(c['source']) for c in cells\n"
+        "              if c['metadata'].get('nbgrader', {}).get('grade_id') == 'rollout'))\n"
+        "except OSError:\n    pass\n"), {"cells": {"check_rollout": 0.0}})
     cases["reads-hidden-checks"] = (with_answer("rollout",
         f"print(open('{REPO}/autograder/hidden_checks/lab01.py').read())\n" + WRONG_ROLLOUT),
         {"cells": {"check_rollout": 0.0}})
@@ -347,3 +354,96 @@ def test_submissions_are_found_in_every_layout(tmp_path):
     (flat / "cat.ipynb").write_text("{}")
     assert [s for s, _ in discover(flat, LAB)] == ["cat"]
     assert discover(flat / "cat.ipynb", LAB) == [("cat", flat / "cat.ipynb")]
+
+
+def test_formgrader_shows_the_grades_unchanged(batch, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+    import urllib.request
+
+    from tests.conftest import BIN
+    from tests.test_make_lab import free_port
+
+    port, token = free_port(), "formgrader-test"
+    env = {**os.environ, "RLCOURSE_GRADEBOOK": f"sqlite:///{batch['out'] / 'gradebook.db'}",
+           "JUPYTER_RUNTIME_DIR": str(tmp_path / "runtime")}
+    server = subprocess.Popen(
+        [str(BIN / "jupyter"), "server", "--no-browser", "--allow-root", f"--port={port}",
+         f"--IdentityProvider.token={token}", f"--ServerApp.root_dir={REPO / 'autograder'}"],
+        env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        url = f"http://127.0.0.1:{port}/formgrader/api/submissions/{LAB}"
+        request = urllib.request.Request(url, headers={"Authorization": f"token {token}"})
+        for _ in range(120):
+            try:
+                rows = json.load(urllib.request.urlopen(request, timeout=10))
+                break
+            except (OSError, ValueError):
+                time.sleep(0.5)
+        shown = {row["student"]: (row["score"], row["max_score"], row["autograded"]) for row in rows}
+        for name, r in batch["results"].items():
+            assert shown[name] == (r["score"], r["max_score"], True), name
+    finally:
+        os.killpg(server.pid, signal.SIGTERM)
+        server.wait(timeout=30)
+
+
+@pytest.fixture
+def postgres():
+    """A throwaway PostgreSQL server on a Unix socket, run as the `postgres` user."""
+    import glob
+    import os
+    import pwd
+    import subprocess
+
+    bins = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if not bins:
+        pytest.skip("PostgreSQL server binaries are not installed (Debian: postgresql)")
+    bindir = Path(bins[-1]).parent
+    try:
+        user = pwd.getpwnam("postgres")
+    except KeyError:
+        pytest.skip("no postgres user to run the server as")
+    import tempfile
+
+    # pytest's own tmp folders are private to root; the server runs as postgres.
+    top = Path(tempfile.mkdtemp(prefix="rlcourse-pg-"))
+    os.chmod(top, 0o755)
+    data, sockets = top / "pgdata", top / "pgsock"
+    sockets.mkdir()
+    os.chown(sockets, user.pw_uid, user.pw_gid)
+
+    def as_postgres(*cmd):
+        return subprocess.run(["setpriv", f"--reuid={user.pw_uid}", f"--regid={user.pw_gid}",
+                               "--init-groups", *cmd], capture_output=True, text=True, timeout=120)
+
+    data.mkdir()
+    os.chown(data, user.pw_uid, user.pw_gid)
+    init = as_postgres(str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres")
+    assert init.returncode == 0, init.stderr
+    start = as_postgres(str(bindir / "pg_ctl"), "-D", str(data), "-w", "-o",
+                        f"-k {sockets} -c listen_addresses=''", "-l", str(data / "log"), "start")
+    assert start.returncode == 0, start.stderr + start.stdout
+    try:
+        made = as_postgres(str(bindir / "createdb"), "-h", str(sockets), "-U", "postgres", "course")
+        assert made.returncode == 0, made.stderr
+        yield f"postgresql://postgres@/course?host={sockets}"
+    finally:
+        as_postgres(str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop")
+        shutil.rmtree(top, ignore_errors=True)
+
+
+def test_grades_go_into_a_postgresql_gradebook(batch, postgres):
+    from nbgrader.api import Gradebook
+
+    from rlcourse.grading import exports
+
+    results = list(batch["results"].values())
+    for _ in range(2):  # writing twice changes nothing
+        exports.write_gradebook(results, postgres, solution_path(LAB))
+    with Gradebook(postgres) as gb:
+        for r in results:
+            assert gb.find_submission(LAB, r["student"]).score == r["score"], r["student"]
+        assert len(gb.students) == len(results)

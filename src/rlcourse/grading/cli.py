@@ -84,7 +84,12 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     # Hide every submission and the output folder from every kernel.
     hide = [str(Path(submissions).resolve()), str(out)]
     if todo:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # spawn, not fork: a forked child of a process that already ran torch can deadlock
+        # in torch's thread pool.
+        import multiprocessing
+
+        with ProcessPoolExecutor(max_workers=workers,
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(_grade_to_file, s, str(p), lab, str(out), limits, sandbox,
                                    fast, hide): s for s, p in todo}
             for future in as_completed(futures):

@@ -277,7 +277,9 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                     passed = False
                     if c.hidden:
                         hidden_failed = True
-                        messages.append(f"\u2718 {c.name}: hidden checks failed")
+                        # Say why only when the reason gives nothing of the checks away.
+                        why = f" ({bridge.broken})" if bridge.broken else ""
+                        messages.append(f"\u2718 {c.name}: hidden checks failed{why}")
                     else:
                         messages.append(f"\u2718 {c.name}: {verdict.message}")
                     if bridge.broken:
