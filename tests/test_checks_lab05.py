@@ -1,0 +1,257 @@
+"""Lab 05's checks: the reference passes for many seeds, every known mistake fails by name.
+
+The reference also agrees with closed forms, the checks' independent oracles and the textbook.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rlcourse.bridge import LoopbackBridge
+from rlcourse.checks import lab05 as checks
+from rlcourse.checks import names, run_check
+from rlcourse.mdp import TabularMDP
+from rlcourse.reference import lab05_bellman as reference
+from tests.conftest import mutant_namespace
+from tests.mutants.lab05 import MUTANTS
+
+CHECKS = {
+    "lab05.q_from_v": (reference.q_from_v,),
+    "lab05.v_from_q": (reference.v_from_q,),
+    "lab05.advantage": (reference.advantage,),
+    "lab05.backup_pi": (reference.backup_pi,),
+    "lab05.backup_opt": (reference.backup_opt,),
+    "lab05.greedy": (reference.greedy,),
+    "lab05.evaluate_exact": (reference.evaluate_exact,),
+    "lab05.evaluate_iterative": (reference.evaluate_iterative,),
+    "lab05.value_iteration": (reference.value_iteration,),
+    "lab05.policy_iteration": (reference.policy_iteration,),
+}
+SEEDS = range(20)
+
+
+def test_every_registered_check_is_exercised_here():
+    assert names("lab05") == sorted(CHECKS)
+    assert names("lab05", hidden=True) == sorted(CHECKS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_reference_passes_for_20_seeds(name, hidden):
+    for seed in SEEDS:
+        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+        assert verdict.n_cases > 0
+
+
+def student_functions(namespace: dict, arg_names, mode: str):
+    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
+    if mode == "direct":
+        return tuple(namespace[a] for a in arg_names)
+    bridge = LoopbackBridge(namespace)
+    return tuple(bridge.function(a) for a in arg_names)
+
+
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_reference_passes_through_the_grader_bridge(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in (0, 1):
+        verdict = run_check(name, *student_functions(namespace, (name.split(".")[1],), "bridge"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+
+
+def first_failure(mutant, seed: int, mode: str = "direct"):
+    namespace = mutant_namespace("lab05_bellman", mutant)
+    for name, args in mutant.checks:
+        for hidden in (False, True):
+            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
+                                hidden=hidden)
+            if not verdict.passed:
+                return verdict
+    return None
+
+
+def test_catalogue_has_at_least_three_mistakes_per_exercise():
+    per_test_cell = {}
+    for mutant in MUTANTS:
+        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
+    assert set(per_test_cell) == {"check_relations", "check_backups", "check_evaluation",
+                                  "check_value_iteration", "check_policy_iteration"}
+    assert min(per_test_cell.values()) >= 3, per_test_cell
+
+
+@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
+                                            (0, "bridge")])
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
+    verdict = first_failure(mutant, seed, mode)
+    assert verdict is not None, f"no check caught: {mutant.name}"
+    assert mutant.message in verdict.message, verdict.message
+
+
+def test_an_unfinished_exercise_is_told_to_replace_the_stub():
+    def value_iteration(mdp, tol=1e-10, max_iterations=10_000):
+        raise NotImplementedError()
+
+    verdict = run_check("lab05.value_iteration", value_iteration)
+    assert not verdict.passed
+    assert "Replace `raise NotImplementedError()` with your code" in verdict.message
+
+
+def test_writing_into_an_argument_is_named_in_the_notebook():
+    """Seen where the student's code runs in the same process (the notebook, nbgrader).
+
+    Over the grader's bridge the kernel works on a copy, and policy iteration's check catches
+    the consequence instead.
+    """
+    def evaluate_iterative(mdp, pi, k, q0=None):
+        q = np.zeros((mdp.n_states, mdp.n_actions)) if q0 is None else np.asarray(q0)
+        for _ in range(k):
+            q[:] = reference.backup_pi(mdp, q, pi)
+        return q
+
+    verdict = run_check("lab05.evaluate_iterative", evaluate_iterative)
+    assert not verdict.passed
+    assert "changed its argument q0 in place" in verdict.message
+
+
+def test_a_python_loop_over_states_is_still_correct():
+    """The checks grade results, not style: a slow loop that is right passes."""
+    def backup_opt(mdp, q):
+        out = np.zeros((mdp.n_states, mdp.n_actions))
+        for s in range(mdp.n_states):
+            for a in range(mdp.n_actions):
+                for s2 in range(mdp.n_states):
+                    future = 0.0 if mdp.terminal[s2] else max(q[s2])
+                    out[s, a] += mdp.P[s, a, s2] * (mdp.R[s, a, s2] + mdp.gamma * future)
+        return out
+
+    assert run_check("lab05.backup_opt", backup_opt).passed
+
+
+# --- the reference against closed forms and the checks' oracles -------------------------------
+
+@pytest.mark.parametrize("gamma", [0.0, 0.5, 0.9, 0.99])
+def test_value_iteration_on_the_two_state_chain_matches_the_closed_form(gamma):
+    q, history = reference.value_iteration(checks.chain_mdp(gamma), tol=1e-13)
+    np.testing.assert_allclose(q, checks.chain_q_star(gamma), rtol=1e-10)
+    assert history[-1] < 1e-13 <= history[:-1].min(initial=np.inf)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_exact_evaluation_is_the_fixed_point_of_the_policy_backup(seed):
+    rng = np.random.default_rng(seed)
+    mdp = TabularMDP.random(12, 4, gamma=0.95, seed=seed, n_terminal=3, branching=5)
+    pi = rng.dirichlet(np.ones(4), size=12)
+    q_pi = reference.evaluate_exact(mdp, pi)
+    np.testing.assert_allclose(q_pi, checks.oracle_q_pi(mdp, pi), atol=1e-10)
+    np.testing.assert_allclose(reference.backup_pi(mdp, q_pi, pi), q_pi, atol=1e-10)
+    np.testing.assert_array_equal(q_pi[mdp.terminal], 0.0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_backups_are_gamma_contractions_in_the_max_norm(seed):
+    rng = np.random.default_rng(seed)
+    mdp = TabularMDP.random(10, 3, gamma=0.9, seed=seed, n_terminal=2)
+    pi = rng.dirichlet(np.ones(3), size=10)
+    for _ in range(50):
+        q1, q2 = rng.normal(size=(2, 10, 3)) * 10.0 ** rng.integers(-3, 3)
+        gap = np.abs(q1 - q2).max()
+        assert np.abs(reference.backup_opt(mdp, q1) - reference.backup_opt(mdp, q2)).max() \
+            <= mdp.gamma * gap + 1e-12
+        assert np.abs(reference.backup_pi(mdp, q1, pi) - reference.backup_pi(mdp, q2, pi)).max() \
+            <= mdp.gamma * gap + 1e-12
+
+
+@pytest.mark.parametrize("map_name", ["4x4", "8x8"])
+def test_policy_iteration_and_value_iteration_agree_on_frozen_lake(map_name):
+    mdp = checks.frozen_lake(map_name, gamma=0.99)
+    q_vi, _ = reference.value_iteration(mdp, tol=1e-10)
+    pi, q, history = reference.policy_iteration(mdp)
+    np.testing.assert_array_equal(reference.greedy(q_vi), pi)
+    np.testing.assert_allclose(q_vi, q, atol=1e-7)
+    values = [reference.v_from_q(q_i, pi_i) for pi_i, q_i in history]
+    for before, after in zip(values, values[1:], strict=False):
+        assert (after >= before - 1e-10).all()
+    pi_modified, q_modified, _ = reference.policy_iteration(mdp, k=5)
+    np.testing.assert_array_equal(pi_modified, pi)
+    np.testing.assert_allclose(q_modified, q, atol=1e-7)
+
+
+def test_modified_policy_iteration_with_one_backup_is_value_iteration():
+    mdp = TabularMDP.random(6, 3, gamma=0.9, seed=7, n_terminal=1)
+    _, _, iterates = checks.oracle_vi(mdp, 1e-10, 5000, keep_iterates=True)
+    _, _, history = reference.policy_iteration(mdp, k=1, max_iterations=5000)
+    for (_, q_i), q_vi in zip(history, iterates, strict=False):
+        np.testing.assert_allclose(q_i, q_vi, atol=1e-12)
+
+
+def test_greedy_policy_of_frozen_lake_succeeds_as_published():
+    """About 0.74 on the slippery 4x4 lake at gamma = 0.99 (exactly 0.7402 within 100 steps)."""
+    mdp = checks.frozen_lake("4x4", gamma=0.99)
+    q, _ = reference.value_iteration(mdp, tol=1e-10)
+    actions = reference.greedy(q).argmax(axis=1)
+    assert checks.exact_success(mdp, actions, 100) == pytest.approx(0.7402, abs=1e-4)
+    returns, lengths = reference.run_episodes(mdp, reference.greedy(q), 10_000, 100, seed=0)
+    assert abs(returns.mean() - 0.7402) < 4 * np.sqrt(0.74 * 0.26 / 10_000)
+    assert lengths.max() <= 100
+    deterministic = checks.frozen_lake("4x4", gamma=0.99, slippery=False)
+    q, _ = reference.value_iteration(deterministic, tol=1e-10)
+    actions = reference.greedy(q).argmax(axis=1)
+    assert checks.exact_success(deterministic, actions, 100) == pytest.approx(1.0)
+
+
+def test_gridworld_matches_the_textbook_utilities():
+    """Russell and Norvig's 4x3 world (0.8 / 0.1 / 0.1, step -0.04, gamma = 1)."""
+    mdp = reference.make_gridworld(["...G", ".#.P", "S..."], slip=0.2, step_reward=-0.04,
+                                   gamma=1.0)
+    q, _ = reference.value_iteration(mdp, tol=1e-12)
+    v = np.where(mdp.terminal, np.nan, q.max(axis=1)).reshape(3, 4)
+    textbook = np.array([[0.812, 0.868, 0.918, np.nan],
+                         [0.762, np.nan, 0.660, np.nan],
+                         [0.705, 0.655, 0.611, 0.388]])
+    np.testing.assert_allclose(v, textbook, atol=1e-3)
+
+
+def test_the_sampler_matches_the_exact_success_probability():
+    mdp = checks.frozen_lake("4x4", gamma=0.99)
+    actions = np.array([0, 3, 3, 3, 0, 0, 0, 0, 3, 1, 0, 0, 0, 2, 1, 0])
+    exact = checks.exact_success(mdp, actions, 50)
+    stderr = np.sqrt(exact * (1 - exact) / 20_000)
+    assert abs(checks.sampled_success(mdp, actions, 20_000, 50, seed=0) - exact) < 4 * stderr
+    returns, _ = reference.run_episodes(mdp, reference.one_hot(actions, 4), 20_000, 50, seed=1)
+    assert abs(returns.mean() - exact) < 4 * stderr
+
+
+@pytest.mark.parametrize(
+    ("call", "message"),
+    [
+        (lambda mdp: reference.q_from_v(mdp, np.zeros(3)), r"v must have shape \(4,\)"),
+        (lambda mdp: reference.backup_pi(mdp, np.zeros((4, 2)), np.ones((4, 2))),
+         r"pi\[0\] = \[1.0, 1.0\]"),
+        (lambda mdp: reference.evaluate_iterative(mdp, np.full((4, 2), 0.5), -1), "k must be"),
+        (lambda mdp: reference.value_iteration(mdp, max_iterations=0), "max_iterations must be"),
+        (lambda mdp: reference.policy_iteration(mdp, k=0), "k must be None"),
+        (lambda mdp: reference.greedy(np.zeros(4)), "q must have shape"),
+    ],
+    ids=["v shape", "pi rows", "k < 0", "max_iterations", "k = 0", "q ndim"],
+)
+def test_bad_arguments_are_rejected_naming_the_argument(call, message):
+    mdp = TabularMDP.random(4, 2, gamma=0.9, seed=0)
+    with pytest.raises(ValueError, match=message):
+        call(mdp)
+
+
+def test_pymdptoolbox_finds_the_same_optimal_policy():
+    mdptoolbox = pytest.importorskip("mdptoolbox.mdp")
+    mdp = TabularMDP.random(20, 4, gamma=0.9, seed=3)
+    q, _ = reference.value_iteration(mdp, tol=1e-12)
+    solver = mdptoolbox.PolicyIteration(np.transpose(mdp.P, (1, 0, 2)),
+                                        mdp.expected_reward(), mdp.gamma)
+    solver.run()
+    np.testing.assert_array_equal(reference.greedy(q).argmax(axis=1), solver.policy)
+    np.testing.assert_allclose(q.max(axis=1), solver.V, atol=1e-8)
