@@ -8,30 +8,9 @@ checks on each mutant directly; ``tests/test_grading.py`` grades each one with n
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from tests.mutants import Mutant
 
-
-@dataclass(frozen=True)
-class Mutant:
-    """A known-wrong version of one exercise.
-
-    Attributes:
-        name: what the mistake is.
-        cell: the ``grade_id`` of the solution cell edited.
-        edits: ``(old, new)`` replacements; each ``old`` must occur in the reference cell.
-        checks: the check names (``labNN.x``) of the exercise, with the names of the student's
-            definitions they take.
-        message: a phrase the failing check's message must contain.
-        test_cell: the ``grade_id`` of the graded test cell that must lose its points.
-    """
-
-    name: str
-    cell: str
-    edits: tuple[tuple[str, str], ...]
-    checks: tuple[tuple[str, tuple[str, ...]], ...]
-    message: str
-    test_cell: str
-
+__all__ = ["MUTANTS", "Mutant"]
 
 ROLLOUT = (("lab01.rollout", ("rollout",)),)
 ESTIMATE = (("lab01.estimate_return", ("estimate_return",)),)

@@ -46,10 +46,16 @@ def discover(submissions: Path, lab: str) -> list[tuple[str, Path]]:
     return [(p.stem, p) for p in flat]
 
 
+def _init_worker(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
 def _grade_to_file(student: str, path: str, lab: str, out: str, limits: Limits,
-                   sandbox: str, fast: bool, hide: list[str]) -> dict:
+                   sandbox: str, fast: bool, hide: list[str], threads: int) -> dict:
     result = grade_notebook(Path(path), lab, student, limits=limits, sandbox=sandbox,
-                            hide=[Path(h) for h in hide], fast=fast)
+                            hide=[Path(h) for h in hide], fast=fast, threads=threads)
     target = Path(out) / "results" / f"{student}.json"
     exports._atomic_write(target, json.dumps(result, indent=1))
     return result
@@ -88,10 +94,12 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
         # in torch's thread pool.
         import multiprocessing
 
-        with ProcessPoolExecutor(max_workers=workers,
+        threads = max(1, (os.cpu_count() or 1) // workers)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                 initargs=(threads,),
                                  mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(_grade_to_file, s, str(p), lab, str(out), limits, sandbox,
-                                   fast, hide): s for s, p in todo}
+                                   fast, hide, threads): s for s, p in todo}
             for future in as_completed(futures):
                 r = future.result()
                 results[r["student"]] = r

@@ -191,7 +191,8 @@ def _sha256(path: Path) -> str:
 
 def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                    limits: Limits | None = None, sandbox: str = "auto",
-                   hide: list[Path] | None = None, fast: bool = True) -> dict:
+                   hide: list[Path] | None = None, fast: bool = True,
+                   threads: int | None = None) -> dict:
     """Grade one submitted notebook; never raises for a bad submission.
 
     Returns:
@@ -240,6 +241,10 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     limits = limits or Limits()
     hidden_paths, shown = sandbox_paths(root, lab, hide or [])
     env = {"RLCOURSE_FAST": "1" if fast else "0", "PYTHONDONTWRITEBYTECODE": "1"}
+    if threads:
+        # Several kernels side by side: one BLAS/OpenMP pool each, sized to its share of cores.
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            env[var] = str(threads)
     with tempfile.TemporaryDirectory(prefix="rlcourse-grade-") as tmp:
         work = Path(tmp) / "work"
         kernel = SandboxedKernel(work, hidden_paths, limits, env, sandbox, show=shown)
