@@ -20,7 +20,7 @@ export MUJOCO_GL ?= egl
 # Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
 PIP := $(BIN)/python -m pip --disable-pip-version-check
 
-.PHONY: lab test release export lectures grade gradescope setup sysdeps clean help
+.PHONY: lab test testdeps release export lectures grade gradescope setup sysdeps clean help
 
 help:
 	@sed -n '1,12p' Makefile | sed 's/^# \{0,1\}//'
@@ -66,7 +66,19 @@ lab: $(STAMP)
 	$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=labs \
 	  $(if $(filter 0,$(shell id -u)),--allow-root) $(ARGS)
 
-test: $(STAMP)
+# Tests look at the grader's HTML feedback in a real headless browser.
+testdeps:
+	@if ! command -v chromium >/dev/null; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing chromium for the headless-browser tests (apt-get)"; \
+	    (apt-get install -y -qq chromium >/dev/null 2>&1 || \
+	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)); \
+	  else \
+	    echo "warning: chromium not found; the headless-browser tests will be skipped"; \
+	  fi; \
+	fi
+
+test: $(STAMP) testdeps
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 release: $(STAMP)

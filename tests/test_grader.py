@@ -447,3 +447,26 @@ def test_grades_go_into_a_postgresql_gradebook(batch, postgres):
         for r in results:
             assert gb.find_submission(LAB, r["student"]).score == r["score"], r["student"]
         assert len(gb.students) == len(results)
+
+
+def test_feedback_pages_render_in_a_headless_browser(batch, tmp_path):
+    import shutil as _shutil
+    import subprocess
+
+    browser = _shutil.which("chromium") or _shutil.which("chromium-browser")
+    if not browser:
+        pytest.skip("chromium is not installed (make testdeps installs it)")
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+             "--disable-component-update", "--disable-sync", "--no-first-run",
+             f"--user-data-dir={tmp_path / 'profile'}"]
+    for name in ("reference", "infinite-loop"):
+        page = batch["out"] / "feedback" / f"{name}.html"
+        dom = subprocess.run([browser, *flags, "--dump-dom", page.as_uri()], capture_output=True,
+                             text=True, timeout=120).stdout
+        r = batch["results"][name]
+        assert f"{r['score']:g} / {r['max_score']:g}" in dom, dom[:500]
+        assert dom.count('class="test ') == len(r["tests"])
+        shot = tmp_path / f"{name}.png"
+        subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=900,1200",
+                        page.as_uri()], capture_output=True, timeout=120)
+        assert shot.stat().st_size > 10_000, "the screenshot is blank"
