@@ -21,7 +21,8 @@ from tests.conftest import REPO, cell_source, lab_path, load_notebook, mutants_o
 
 LAB = "lab01_mdps"
 FULL = 10.0
-pytestmark = pytest.mark.slow
+# Every test here shares one graded batch: keep them on one xdist worker.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("grader")]
 
 WRONG_ROLLOUT = "def rollout(env, policy, max_steps, seed):\n    return None\n"
 PWNED = Path("/var/tmp/rlcourse-pwned")

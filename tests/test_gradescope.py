@@ -14,7 +14,7 @@ import pytest
 
 from tests.conftest import REPO, lab_path, solution_path
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("gradescope")]
 
 
 @pytest.fixture(scope="module")

@@ -45,7 +45,9 @@ def mutant_notebook(lab: str, mutant) -> dict:
 _GRADED: dict[str, dict] = {}
 
 
-@pytest.fixture(params=LABS)
+# One xdist worker per lab: each lab is graded once, on the worker that runs its tests.
+@pytest.fixture(params=[pytest.param(lab, marks=pytest.mark.xdist_group(f"nbgrader-{lab}"))
+                        for lab in LABS])
 def graded(request, tmp_path_factory):
     """A copy of the course, with one lab's submissions graded by `nbgrader autograde`.
 
