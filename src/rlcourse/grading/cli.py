@@ -67,7 +67,10 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     """Grade every submission (skipping those already graded unchanged) and write every export."""
     import hashlib
 
+    from rlcourse.grading.engine import require_bridge_ready
+
     lab = find_lab(lab)
+    require_bridge_ready(lab)
     out = Path(out).resolve()
     limits = limits or Limits()
     workers = workers or os.cpu_count() or 1

@@ -1,0 +1,148 @@
+"""Lab 06's checks: the reference passes for many seeds, every known mistake fails by name."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rlcourse.checks import names, run_check
+from rlcourse.checks.lab06 import (
+    Recorder,
+    Rule,
+    make_env,
+    parse_log,
+    policy_value,
+    recording_env,
+    replay,
+    value_iteration,
+)
+from rlcourse.mdp import TabularMDP
+from rlcourse.reference import lab06_sampled_backups as reference
+from tests.conftest import mutant_namespace
+from tests.mutants.lab06 import MUTANTS
+
+CHECKS = {
+    "lab06.epsilon_greedy": (reference.epsilon_greedy,),
+    "lab06.boltzmann": (reference.boltzmann_probs, reference.boltzmann),
+    "lab06.q_learning_update": (reference.q_learning_update,),
+    "lab06.sarsa_update": (reference.sarsa_update,),
+    "lab06.q_learning": (reference.q_learning,),
+    "lab06.sarsa": (reference.sarsa,),
+}
+SEEDS = range(20)
+
+
+def test_every_registered_check_is_exercised_here():
+    assert names("lab06") == sorted(CHECKS)
+    assert names("lab06", hidden=True) == sorted(CHECKS)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(CHECKS))
+def test_reference_passes_for_20_seeds(name, hidden):
+    for seed in SEEDS:
+        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+        assert verdict.n_cases > 0
+
+
+def first_failure(mutant, seed: int):
+    namespace = mutant_namespace("lab06_sampled_backups", mutant)
+    for name, args in mutant.checks:
+        for hidden in (False, True):
+            verdict = run_check(name, *(namespace[a] for a in args), seed=seed, hidden=hidden)
+            if not verdict.passed:
+                return verdict
+    return None
+
+
+def test_catalogue_has_at_least_three_mistakes_per_exercise():
+    per_test_cell = {}
+    for mutant in MUTANTS:
+        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
+    assert set(per_test_cell) == {"check_exploration", "check_updates", "check_q_learning",
+                                  "check_sarsa"}
+    assert min(per_test_cell.values()) >= 3, per_test_cell
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed):
+    verdict = first_failure(mutant, seed)
+    assert verdict is not None, f"no check caught: {mutant.name}"
+    assert mutant.message in verdict.message, verdict.message
+
+
+# --- the oracles the checks lean on -------------------------------------------------------------
+
+def test_value_iteration_on_a_two_state_chain_matches_the_closed_form():
+    # State 0 pays 1 per step and stays (action 0) or moves to the terminal state 1 paying 0.
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 0] = P[0, 1, 1] = 1.0
+    P[1, :, 1] = 1.0
+    R = np.zeros((2, 2, 2))
+    R[0, 0, 0] = 1.0
+    mdp = TabularMDP(P, R, 0.9, np.array([False, True]))
+    q = value_iteration(mdp)
+    np.testing.assert_allclose(q[0], [1 / (1 - 0.9), 0.0], atol=1e-9)
+    np.testing.assert_allclose(policy_value(mdp, np.array([0, 0])), [10.0, 0.0], atol=1e-9)
+
+
+def test_greedy_policy_of_q_star_is_optimal_on_frozen_lake():
+    env = make_env("FrozenLake-v1")
+    mdp = TabularMDP.from_gym(env, gamma=0.95)
+    env.close()
+    q = value_iteration(mdp)
+    v = policy_value(mdp, q.argmax(axis=1))
+    np.testing.assert_allclose(v, q.max(axis=1), atol=1e-9)
+
+
+def test_replay_of_the_reference_log_reproduces_its_q_table():
+    recorder = Recorder()
+    env = recording_env(make_env("FrozenLake-v1", max_episode_steps=5), recorder)
+    result = reference.q_learning(env, 500, 0.9, reference.polynomial_step_size(0.7),
+                                  reference.uniform_random, seed=4)
+    env.close()
+    steps, episodes = parse_log(recorder, "q_learning(...)", 500, 4)
+    q, visits = replay(steps, 16, 4, 0.9, reference.polynomial_step_size(0.7), Rule(sarsa=False))
+    np.testing.assert_allclose(result.q, q, atol=1e-12)
+    np.testing.assert_array_equal(result.visits, visits)
+    assert [e.end for e in episodes] == result.episode_ends.tolist()
+    assert any(s.truncated for s in steps) and any(s.terminated for s in steps)
+
+
+def test_two_seeded_runs_match_and_another_seed_differs():
+    def policy(q_values, rng):
+        return reference.epsilon_greedy(q_values, 0.2, rng)
+
+    def run(seed):
+        env = make_env("CliffWalking-v1")
+        out = reference.sarsa(env, 400, 1.0, reference.constant_step_size(0.5), policy, seed)
+        env.close()
+        return out.q
+
+    np.testing.assert_array_equal(run(3), run(3))
+    assert not np.array_equal(run(3), run(4))
+
+
+def test_boltzmann_is_finite_for_huge_values_and_near_greedy_when_cold():
+    probs = reference.boltzmann_probs(np.array([1e6, 1e6 - 1.0, -1e6]), 1.0)
+    np.testing.assert_allclose(probs, [1 / (1 + np.exp(-1)), np.exp(-1) / (1 + np.exp(-1)), 0.0])
+    assert reference.boltzmann_probs(np.array([0.0, 1.0]), 1e-3)[1] == pytest.approx(1.0)
+
+
+def test_a_truncated_step_bootstraps_and_a_terminated_one_does_not():
+    q = np.array([[0.0, 0.0], [4.0, 2.0]])
+    assert reference.q_learning_update(q.copy(), 0, 0, 1.0, 1, False, 1.0, 0.5) == 3.0
+    assert reference.q_learning_update(q.copy(), 0, 0, 1.0, 1, True, 1.0, 0.5) == 1.0
+    assert reference.sarsa_update(q.copy(), 0, 0, 1.0, 1, 1, False, 1.0, 0.5) == 2.0
+
+
+def test_an_unfinished_loop_is_told_to_replace_the_stub():
+    def q_learning(env, n_steps, gamma, step_size, behaviour, seed=0):
+        raise NotImplementedError()
+
+    verdict = run_check("lab06.q_learning", q_learning)
+    assert not verdict.passed
+    assert "Replace `raise NotImplementedError()` with your code" in verdict.message
