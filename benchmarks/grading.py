@@ -1,11 +1,11 @@
-"""How well `rlcourse-grade` uses its workers: 40 lab-01 submissions on N workers.
+"""How well `rlcourse-grade` uses its workers: 40 lab-01 submissions on the machine's cores.
 
-Target (issue): the batch takes at most 1.3 x (40 x one submission's time / N).
+Target (issue): on 2 cores the batch takes at most 1.3 x (40 x one submission's time / 2).
 
     .venv/bin/python benchmarks/grading.py [--submissions 40] [--workers 2]
 
 It grades one submission alone first (its wall time is t1), then the batch of copies from
-an empty output folder (wall time T), and prints T / (n x t1 / workers). Side by side, it
+an empty output folder (wall time T), and prints T / (n x t1 / cores). Side by side, it
 times `nbgrader autograde` on the same submissions, which grades one at a time.
 """
 
@@ -49,10 +49,11 @@ def main() -> None:
         results = grade_batch(LAB, folder, tmp / "out", workers=args.workers, log=lambda *_: None)
         batch = time.perf_counter() - start
         assert all(r["score"] == r["max_score"] for r in results)
-        ideal = args.submissions * t1 / args.workers
-        print(f"cores: {os.cpu_count()}, workers: {args.workers}, submissions: {args.submissions}")
+        cores = os.cpu_count() or 1
+        ideal = args.submissions * t1 / cores
+        print(f"cores: {cores}, workers: {args.workers}, submissions: {args.submissions}")
         print(f"one submission alone: {t1:.1f} s")
-        print(f"batch: {batch:.1f} s; ideal n*t1/workers: {ideal:.1f} s; "
+        print(f"batch: {batch:.1f} s; ideal n*t1/cores: {ideal:.1f} s; "
               f"ratio {batch / ideal:.2f} (target <= 1.30)")
         if args.nbgrader:
             course = tmp / "course"

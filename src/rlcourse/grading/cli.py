@@ -73,7 +73,9 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     require_bridge_ready(lab)
     out = Path(out).resolve()
     limits = limits or Limits()
-    workers = workers or os.cpu_count() or 1
+    # One more worker than cores: each submission alternates between its kernel and the
+    # grader's checks, and the extra worker fills those gaps (benchmarks/grading.md).
+    workers = workers or (os.cpu_count() or 1) + 1
     todo, results = [], {}
     found = discover(submissions, lab)
     for student, path in found:
@@ -135,7 +137,8 @@ def main(argv: list[str] | None = None) -> int:
     batch.add_argument("lab")
     batch.add_argument("submissions", type=Path)
     batch.add_argument("--out", type=Path, required=True)
-    batch.add_argument("--workers", type=int, default=None)
+    batch.add_argument("--workers", type=int, default=None,
+                       help="parallel submissions (default: cores + 1)")
     batch.add_argument("--gradebook", default=None, help="SQLAlchemy URL of nbgrader's gradebook")
     for p in (one, batch):
         p.add_argument("--cell-timeout", type=float, default=Limits.cell_seconds)
