@@ -8,7 +8,7 @@ contain. ``tests/test_checks_lab05.py`` runs the checks on each mutant directly;
 
 from __future__ import annotations
 
-from tests.mutants.lab01 import Mutant
+from tests.mutants import Mutant
 
 RELATIONS = (("lab05.q_from_v", ("q_from_v",)), ("lab05.v_from_q", ("v_from_q",)),
              ("lab05.advantage", ("advantage",)))

@@ -8,7 +8,7 @@ checks on each mutant directly; ``tests/test_grading.py`` grades each one with n
 
 from __future__ import annotations
 
-from tests.mutants.lab01 import Mutant
+from tests.mutants import Mutant
 
 EXPLORATION = (("lab06.epsilon_greedy", ("epsilon_greedy",)),
                ("lab06.boltzmann", ("boltzmann_probs", "boltzmann")))

@@ -1,0 +1,189 @@
+"""Lab 02's checks: the reference passes for many seeds, directly and through the grader's
+bridge, and every known mistake fails by name in both modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from rlcourse.bridge import LoopbackBridge
+from rlcourse.checks import names, run_check
+from rlcourse.checks.lab02 import Cosine, Linear, Quadratic, RewardTable, Step, tail_probability
+from rlcourse.reference import lab02_score_function as reference
+from tests.conftest import mutant_namespace
+from tests.mutants.lab02 import MUTANTS
+
+ARG_NAMES = {
+    "lab02.gaussian_score": ("gaussian_score",),
+    "lab02.categorical_score": ("categorical_score",),
+    "lab02.sf_gradient_gaussian": ("sf_gradient_gaussian",),
+    "lab02.sf_gradient_categorical": ("sf_gradient_categorical",),
+    "lab02.pathwise_gradient": ("pathwise_gradient",),
+    "lab02.surrogate_gradient": ("surrogate_gradient",),
+    "lab02.step_gradient": ("step_gradient",),
+    "lab02.is_surrogate": ("is_surrogate",),
+}
+SEEDS = range(20)
+
+
+def student_functions(namespace: dict, arg_names, mode: str):
+    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
+    if mode == "direct":
+        return tuple(namespace[a] for a in arg_names)
+    bridge = LoopbackBridge(namespace)
+    return tuple(bridge.function(a) for a in arg_names)
+
+
+def test_every_registered_check_is_exercised_here():
+    assert names("lab02") == sorted(ARG_NAMES)
+    assert names("lab02", hidden=True) == sorted(ARG_NAMES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(ARG_NAMES))
+def test_reference_passes_for_20_seeds(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in SEEDS:
+        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "direct"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+        assert verdict.n_cases > 0
+
+
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(ARG_NAMES))
+def test_reference_passes_through_the_grader_bridge(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in (0, 1):
+        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+
+
+def first_failure(mutant, seed: int, mode: str):
+    namespace = mutant_namespace("lab02_score_function", mutant)
+    for name, args in mutant.checks:
+        for hidden in (False, True):
+            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
+                                hidden=hidden)
+            if not verdict.passed:
+                return verdict
+    return None
+
+
+def test_catalogue_has_at_least_three_mistakes_per_exercise():
+    per_test_cell: dict[str, int] = {}
+    for mutant in MUTANTS:
+        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
+    assert set(per_test_cell) == {"check_scores", "check_sf_gradients", "check_pathwise",
+                                  "check_step", "check_is_surrogate"}
+    assert min(per_test_cell.values()) >= 3, per_test_cell
+
+
+@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
+                                            (0, "bridge")])
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
+    verdict = first_failure(mutant, seed, mode)
+    assert verdict is not None, f"no check caught: {mutant.name}"
+    assert mutant.message in verdict.message, verdict.message
+
+
+def test_an_unfinished_exercise_is_told_to_replace_the_stub():
+    def sf_gradient_gaussian(f, mean, log_std, n_samples, rng):
+        raise NotImplementedError()
+
+    verdict = run_check("lab02.sf_gradient_gaussian", sf_gradient_gaussian)
+    assert not verdict.passed
+    assert "Replace `raise NotImplementedError()` with your code" in verdict.message
+
+
+def test_a_student_class_returning_floats_is_told_to_return_a_tensor():
+    def is_surrogate(mean, log_std, x, f_values, old_mean, old_log_std):
+        return float(f_values.mean())
+
+    verdict = run_check("lab02.is_surrogate", is_surrogate)
+    assert not verdict.passed
+    assert "return a 0-d torch tensor" in verdict.message
+
+
+# The objectives the checks hand to student code: their closed forms are right.
+
+
+def monte_carlo_gradient(f, mean, log_std, n=400_000, seed=0):
+    """The pathwise gradient by torch autograd on many samples, as an independent check."""
+    gen = torch.Generator().manual_seed(seed)
+    m = torch.tensor(mean, requires_grad=True)
+    s = torch.tensor(log_std, requires_grad=True)
+    x = m + s.exp() * torch.randn((n, len(mean)), generator=gen, dtype=torch.float64)
+    f(x).mean().backward()
+    return np.concatenate([m.grad.numpy(), s.grad.numpy()])
+
+
+@pytest.mark.parametrize("f", [Linear([1.0, -2.0], bias=0.5),
+                               Quadratic([1.0, 0.5], [0.3, -1.0]),
+                               Cosine([1.5, 0.7])], ids=["linear", "quadratic", "cosine"])
+def test_closed_form_gradients_agree_with_autograd_on_many_samples(f):
+    mean, log_std = np.array([0.4, -0.2]), np.array([-0.3, 0.2])
+    np.testing.assert_allclose(monte_carlo_gradient(f, mean, log_std),
+                               f.exact_gradient(mean, log_std), atol=0.02)
+
+
+def test_step_gradient_of_the_tail_probability_is_the_density_at_the_threshold():
+    mean, log_std, c = 0.3, np.log(0.7), 1.0
+    grad = Step(c).exact_gradient(np.array([mean]), np.array([log_std]))
+    z = (c - mean) / 0.7
+    phi = np.exp(-0.5 * z**2) / np.sqrt(2 * np.pi)
+    np.testing.assert_allclose(grad, [phi / 0.7, phi * z], rtol=1e-6)
+    assert tail_probability(mean, mean, log_std) == pytest.approx(0.5)
+
+
+def test_reward_table_gradient_and_spread_match_enumeration():
+    table = RewardTable([1.0, -0.5, 2.0])
+    logits = np.array([0.2, -1.0, 0.5])
+    probs = np.exp(logits) / np.exp(logits).sum()
+    terms = np.array([table.rewards[a] * (np.eye(3)[a] - probs) for a in range(3)])
+    np.testing.assert_allclose(table.exact_gradient(logits), probs @ terms)
+    np.testing.assert_allclose(table.per_sample_std(logits),
+                               np.sqrt(probs @ (terms - probs @ terms) ** 2))
+
+
+def test_objectives_record_what_they_saw_through_the_bridge():
+    def student(f, x):
+        return f(x)
+
+    f = Quadratic([1.0], [0.0])
+    x = np.array([[1.0], [2.0], [2.0]])
+    out = LoopbackBridge({"student": student}).function("student")(f, x)
+    np.testing.assert_allclose(out, [1.0, 4.0, 4.0])
+    assert (f.n_calls, f.n_points, f.n_distinct) == (1, 3, 2)
+    np.testing.assert_allclose(f.point_sum, [5.0])
+
+
+def test_the_variance_check_passes_averages_and_names_estimates_that_do_not_shrink():
+    from rlcourse.checks import CheckFailure
+    from rlcourse.checks.lab02 import check_variance_scaling
+
+    def averaged(n_samples, seed):
+        return np.random.default_rng(seed).standard_normal((n_samples, 3)).mean(axis=0)
+
+    def one_sample(n_samples, seed):
+        return np.random.default_rng(seed).standard_normal(3)
+
+    check_variance_scaling(averaged, "averaged", seed=0)
+    with pytest.raises(CheckFailure, match="barely shrinks"):
+        check_variance_scaling(one_sample, "one sample", seed=0)
+
+
+def test_a_correct_float32_pathwise_gradient_passes():
+    def pathwise_gradient(f, mean, log_std, n_samples, generator):
+        mean = mean.float().requires_grad_(True)
+        log_std = log_std.float().requires_grad_(True)
+        eps = torch.randn((n_samples, mean.shape[0]), generator=generator)
+        f(mean + log_std.exp() * eps).mean().backward()
+        return mean.grad, log_std.grad
+
+    verdict = run_check("lab02.pathwise_gradient", pathwise_gradient)
+    assert verdict.passed, verdict.message
