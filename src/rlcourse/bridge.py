@@ -67,6 +67,11 @@ class Portable:
     ``sync`` the attributes that change while student code uses it (a call counter, the seeds
     it saw); those travel back after each call. Only classes defined in the ``rlcourse``
     package are portable, because the kernel must be able to import them.
+
+    Over the bridge each call rebuilds the object from its arguments and synced attributes, so
+    any other state starts afresh every call (in a notebook it persists): a check that needs
+    state across calls must name it in ``sync``, or use a fresh object per call. Two arguments
+    that are the same object arrive as two objects.
     """
 
     sync: tuple[str, ...] = ()
