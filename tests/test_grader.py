@@ -17,7 +17,15 @@ import pytest
 
 from rlcourse.grading.cli import discover, grade_batch
 from rlcourse.grading.sandbox import Limits, bubblewrap_available
-from tests.conftest import REPO, cell_source, lab_path, load_notebook, mutants_of, mutate, solution_path
+from tests.conftest import (
+    REPO,
+    cell_source,
+    lab_path,
+    load_notebook,
+    mutants_of,
+    mutate,
+    solution_path,
+)
 
 LAB = "lab01_mdps"
 FULL = 10.0

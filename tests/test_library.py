@@ -14,7 +14,6 @@ from rlcourse.plotting import plot_learning_curve
 from rlcourse.reference import lab01_mdps as reference
 from tests.conftest import REPO
 
-
 # --- TabularMDP ---------------------------------------------------------------------------------
 
 def test_frozen_lake_model_rows_are_distributions_and_holes_and_goal_are_terminal():

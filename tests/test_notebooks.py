@@ -5,13 +5,12 @@ from __future__ import annotations
 import filecmp
 import os
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-from tests.conftest import BIN, LABS, REPO, cell_source, cells_by_grade_id, lab_path, load_notebook
+from tests.conftest import LABS, REPO, cell_source, cells_by_grade_id, lab_path, load_notebook
 
 ALL_NOTEBOOKS = sorted(
     p.relative_to(REPO).as_posix()
