@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -66,9 +67,16 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path):
     assert report["other_reference_file"] and report["checks"] and report["torch"]
     assert not report["write_repo"] and not report["write_root"]
     assert report["write_tmp"] and report["write_work"]
-    # /tmp is private: only what the kernel wrote, and the way to its own work folder.
-    way = (tmp_path / "work").resolve().relative_to("/tmp").parts[0]
-    assert set(report["tmp"]) <= {"x", way}, report["tmp"]
+    # /tmp is private: only what the kernel wrote, and the way to what is bound back (its
+    # work folder; the package and the venv when the checkout itself lives under /tmp).
+    import sys
+
+    import rlcourse
+
+    bound = [tmp_path / "work", Path(sys.prefix), Path(rlcourse.__file__).parents[1]]
+    ways = {p.resolve().relative_to("/tmp").parts[0] for p in bound
+            if str(p.resolve()).startswith("/tmp/")}
+    assert set(report["tmp"]) <= {"x", *ways}, report["tmp"]
     assert not report["internet"] and not report["loopback"]
     assert report["uid"] != 0
 
