@@ -81,3 +81,28 @@ def mutants_of(lab: str) -> list:
 def total_points(lab: str) -> float:
     return sum(c["metadata"]["nbgrader"].get("points", 0)
                for c in cells_by_grade_id(solution_path(lab)).values())
+
+
+def student_functions(namespace: dict, arg_names, mode: str) -> tuple:
+    """The functions a check gets: the objects themselves (``"direct"``, as in a notebook), or
+    proxies over the grader's data-only bridge (``"bridge"``)."""
+    if mode == "direct":
+        return tuple(namespace[a] for a in arg_names)
+    from rlcourse.bridge import LoopbackBridge
+
+    bridge = LoopbackBridge(namespace)
+    return tuple(bridge.function(a) for a in arg_names)
+
+
+def mutant_first_failure(lab: str, mutant, seed: int, mode: str = "direct"):
+    """The first failing verdict (visible, then hidden) of a mutant's checks, or None."""
+    from rlcourse.checks import run_check
+
+    namespace = mutant_namespace(lab, mutant)
+    for name, args in mutant.checks:
+        for hidden in (False, True):
+            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
+                                hidden=hidden)
+            if not verdict.passed:
+                return verdict
+    return None

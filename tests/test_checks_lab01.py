@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import pytest
 
-from rlcourse.bridge import LoopbackBridge
 from rlcourse.checks import CheckError, check, names, run_check
 from rlcourse.reference import lab01_mdps as reference
-from tests.conftest import mutant_namespace
+from tests.conftest import mutant_first_failure, mutant_namespace, student_functions
 from tests.mutants.lab01 import MUTANTS
 
+LAB = "lab01_mdps"
 CHECKS = {
     "lab01.rollout": (reference.rollout,),
     "lab01.estimate_return": (reference.estimate_return,),
@@ -40,14 +40,6 @@ ARG_NAMES = {"lab01.rollout": ("rollout",), "lab01.estimate_return": ("estimate_
              "lab01.cem": ("cross_entropy_method",)}
 
 
-def student_functions(namespace: dict, arg_names, mode: str):
-    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
-    if mode == "direct":
-        return tuple(namespace[a] for a in arg_names)
-    bridge = LoopbackBridge(namespace)
-    return tuple(bridge.function(a) for a in arg_names)
-
-
 @pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
 @pytest.mark.parametrize("name", sorted(CHECKS))
 def test_reference_passes_through_the_grader_bridge(name, hidden):
@@ -59,14 +51,7 @@ def test_reference_passes_through_the_grader_bridge(name, hidden):
 
 
 def first_failure(mutant, seed: int, mode: str = "direct"):
-    namespace = mutant_namespace("lab01_mdps", mutant)
-    for name, args in mutant.checks:
-        for hidden in (False, True):
-            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
-                                hidden=hidden)
-            if not verdict.passed:
-                return verdict
-    return None
+    return mutant_first_failure(LAB, mutant, seed, mode)
 
 
 def test_catalogue_has_at_least_three_mistakes_per_exercise():

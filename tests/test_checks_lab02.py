@@ -11,8 +11,10 @@ from rlcourse.bridge import LoopbackBridge
 from rlcourse.checks import names, run_check
 from rlcourse.checks.lab02 import Cosine, Linear, Quadratic, RewardTable, Step, tail_probability
 from rlcourse.reference import lab02_score_function as reference
-from tests.conftest import mutant_namespace
+from tests.conftest import mutant_first_failure, student_functions
 from tests.mutants.lab02 import MUTANTS
+
+LAB = "lab02_score_function"
 
 ARG_NAMES = {
     "lab02.gaussian_score": ("gaussian_score",),
@@ -25,14 +27,6 @@ ARG_NAMES = {
     "lab02.is_surrogate": ("is_surrogate",),
 }
 SEEDS = range(20)
-
-
-def student_functions(namespace: dict, arg_names, mode: str):
-    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
-    if mode == "direct":
-        return tuple(namespace[a] for a in arg_names)
-    bridge = LoopbackBridge(namespace)
-    return tuple(bridge.function(a) for a in arg_names)
 
 
 def test_every_registered_check_is_exercised_here():
@@ -62,15 +56,8 @@ def test_reference_passes_through_the_grader_bridge(name, hidden):
         assert verdict.passed, f"seed {seed}: {verdict.message}"
 
 
-def first_failure(mutant, seed: int, mode: str):
-    namespace = mutant_namespace("lab02_score_function", mutant)
-    for name, args in mutant.checks:
-        for hidden in (False, True):
-            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
-                                hidden=hidden)
-            if not verdict.passed:
-                return verdict
-    return None
+def first_failure(mutant, seed: int, mode: str = "direct"):
+    return mutant_first_failure(LAB, mutant, seed, mode)
 
 
 def test_catalogue_has_at_least_three_mistakes_per_exercise():

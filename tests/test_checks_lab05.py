@@ -8,14 +8,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rlcourse.bridge import LoopbackBridge
 from rlcourse.checks import lab05 as checks
 from rlcourse.checks import names, run_check
 from rlcourse.mdp import TabularMDP
 from rlcourse.reference import lab05_bellman as reference
-from tests.conftest import mutant_namespace
+from tests.conftest import mutant_first_failure, student_functions
 from tests.mutants.lab05 import MUTANTS
 
+LAB = "lab05_bellman"
 CHECKS = {
     "lab05.q_from_v": (reference.q_from_v,),
     "lab05.v_from_q": (reference.v_from_q,),
@@ -46,14 +46,6 @@ def test_reference_passes_for_20_seeds(name, hidden):
         assert verdict.n_cases > 0
 
 
-def student_functions(namespace: dict, arg_names, mode: str):
-    """The functions a check gets: the objects themselves, or proxies over the grader's bridge."""
-    if mode == "direct":
-        return tuple(namespace[a] for a in arg_names)
-    bridge = LoopbackBridge(namespace)
-    return tuple(bridge.function(a) for a in arg_names)
-
-
 @pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
 @pytest.mark.parametrize("name", sorted(CHECKS))
 def test_reference_passes_through_the_grader_bridge(name, hidden):
@@ -65,14 +57,7 @@ def test_reference_passes_through_the_grader_bridge(name, hidden):
 
 
 def first_failure(mutant, seed: int, mode: str = "direct"):
-    namespace = mutant_namespace("lab05_bellman", mutant)
-    for name, args in mutant.checks:
-        for hidden in (False, True):
-            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
-                                hidden=hidden)
-            if not verdict.passed:
-                return verdict
-    return None
+    return mutant_first_failure(LAB, mutant, seed, mode)
 
 
 def test_catalogue_has_at_least_three_mistakes_per_exercise():

@@ -18,9 +18,10 @@ from rlcourse.checks.lab06 import (
 )
 from rlcourse.mdp import TabularMDP
 from rlcourse.reference import lab06_sampled_backups as reference
-from tests.conftest import mutant_namespace
+from tests.conftest import mutant_first_failure
 from tests.mutants.lab06 import MUTANTS
 
+LAB = "lab06_sampled_backups"
 CHECKS = {
     "lab06.epsilon_greedy": (reference.epsilon_greedy,),
     "lab06.boltzmann": (reference.boltzmann_probs, reference.boltzmann),
@@ -47,14 +48,8 @@ def test_reference_passes_for_20_seeds(name, hidden):
         assert verdict.n_cases > 0
 
 
-def first_failure(mutant, seed: int):
-    namespace = mutant_namespace("lab06_sampled_backups", mutant)
-    for name, args in mutant.checks:
-        for hidden in (False, True):
-            verdict = run_check(name, *(namespace[a] for a in args), seed=seed, hidden=hidden)
-            if not verdict.passed:
-                return verdict
-    return None
+def first_failure(mutant, seed: int, mode: str = "direct"):
+    return mutant_first_failure(LAB, mutant, seed, mode)
 
 
 def test_catalogue_has_at_least_three_mistakes_per_exercise():
