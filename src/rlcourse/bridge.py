@@ -176,7 +176,9 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
     if callable(obj) and getattr(obj, "__module__", "").startswith("rlcourse.") and \
             "<" not in getattr(obj, "__qualname__", "<"):
         return {"__function__": f"{obj.__module__}:{obj.__qualname__}"}
-    if handles is not None and not records:
+    # Kernel side: what can't travel as data (an object the student made, a torch module)
+    # goes back by reference, and the grader calls its methods over the bridge.
+    if handles is not None and (not records or callable(obj)):
         handles[id(obj)] = obj
         return {"__handle__": id(obj)}
     if records and hasattr(obj, "__dict__") and not callable(obj):
@@ -342,7 +344,8 @@ def _gradient(cls: Callable, params: tuple, request: dict) -> tuple:
 
     leaves = [torch.as_tensor(p).detach().clone().requires_grad_(True) for p in params]
     method_args = decode(request.get("method_args", []), _KERNEL_HANDLES)
-    out = getattr(cls(*leaves), str(request["method"]))(*method_args)
+    extra_args = decode(request.get("extra_args", []), _KERNEL_HANDLES)
+    out = getattr(cls(*leaves, *extra_args), str(request["method"]))(*method_args)
     if not isinstance(out, torch.Tensor) or not out.requires_grad:
         return (None,) * len(leaves)
     grads = torch.autograd.grad(out.sum(), leaves, allow_unused=True)
@@ -383,11 +386,14 @@ class RemoteCallable:
     def __call__(self, *args, **kwargs):
         return self.bridge.request({"op": "call", "target": self._target()}, args, kwargs)
 
-    def gradient(self, params: tuple, method: str, method_args: tuple) -> tuple:
-        """Autograd in the kernel: gradients of ``sum(self(*params).method(*method_args))``."""
+    def gradient(self, params: tuple, method: str, method_args: tuple,
+                 extra_args: tuple = ()) -> tuple:
+        """Autograd in the kernel: gradients of
+        ``sum(self(*params, *extra_args).method(*method_args))`` w.r.t. ``params``."""
         return self.bridge.request(
             {"op": "grad", "target": self._target(), "method": method,
-             "method_args": encode(tuple(method_args))}, tuple(params), {})
+             "method_args": encode(tuple(method_args)), "extra_args": encode(tuple(extra_args))},
+            tuple(params), {})
 
     def __repr__(self) -> str:
         return f"<remote {self.name or self.method}>"

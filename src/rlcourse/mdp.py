@@ -22,7 +22,8 @@ import numpy as np
 
 from rlcourse.bridge import Portable
 
-__all__ = ["TabularMDP"]
+__all__ = ["TabularMDP", "exact_policy_gradient", "policy_values", "sample_episodes",
+           "softmax_policy", "state_visitation", "tiny_mdp"]
 
 
 def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
@@ -221,3 +222,188 @@ class TabularMDP(Portable):
         if n_terminal:
             terminal[-n_terminal:] = True
         return cls(P, R, gamma, terminal, None, f"random(S={n_states}, A={n_actions}, seed={seed})")
+
+
+# --------------------------------------------------------------------------------------------
+# Softmax policies on a TabularMDP: exact values, visitation and the exact policy gradient
+# (lecture 03). Labs 03 and 04 check sampled estimators against these.
+# --------------------------------------------------------------------------------------------
+
+
+def softmax_policy(logits: np.ndarray) -> np.ndarray:
+    """``pi[s, a] = exp(logits[s, a]) / sum_b exp(logits[s, b])``, without overflow.
+
+    Args:
+        logits: ``(n_states, n_actions)`` the tabular policy's parameters theta.
+
+    Returns:
+        ``(n_states, n_actions)``, each row a distribution over actions.
+    """
+    logits = np.asarray(logits, dtype=np.float64)
+    if logits.ndim != 2:
+        raise ValueError(f"logits must have shape (n_states, n_actions), got {logits.shape}")
+    shifted = np.exp(logits - logits.max(axis=1, keepdims=True))
+    return shifted / shifted.sum(axis=1, keepdims=True)
+
+
+def _check_logits(mdp: TabularMDP, logits) -> np.ndarray:
+    logits = np.asarray(logits, dtype=np.float64)
+    if logits.shape != (mdp.n_states, mdp.n_actions):
+        raise ValueError(f"logits must have shape ({mdp.n_states}, {mdp.n_actions}) for "
+                         f"{mdp.name}, got {logits.shape}")
+    return logits
+
+
+def _transient_system(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``I - gamma P_pi`` on the non-terminal states, and their indices."""
+    live = np.flatnonzero(~mdp.terminal)
+    p_pi = np.einsum("sa,sat->st", pi, mdp.P)[np.ix_(live, live)]
+    system = np.eye(len(live)) - mdp.gamma * p_pi
+    if np.linalg.cond(system) > 1e12:
+        raise ValueError(
+            f"the policy's values are infinite on {mdp.name}: with gamma = {mdp.gamma} some "
+            "episodes never reach a terminal state. Use gamma < 1, or a policy and MDP in "
+            "which every episode terminates")
+    return system, live
+
+
+def policy_values(mdp: TabularMDP, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``V^pi`` and ``Q^pi`` of the softmax policy, by a linear solve.
+
+    ``V = r_pi + gamma P_pi V`` on non-terminal states, ``V = 0`` on terminal ones, and
+    ``Q[s, a] = r[s, a] + gamma sum_s' P[s, a, s'] V[s']`` (lecture 05's Bellman equation).
+
+    Returns:
+        ``(v, q)``: ``(n_states,)`` and ``(n_states, n_actions)``.
+    """
+    pi = softmax_policy(_check_logits(mdp, logits))
+    system, live = _transient_system(mdp, pi)
+    r_pi = (pi * mdp.expected_reward()).sum(axis=1)
+    v = np.zeros(mdp.n_states)
+    v[live] = np.linalg.solve(system, r_pi[live])
+    q = mdp.expected_reward() + mdp.gamma * mdp.P @ v
+    q[mdp.terminal] = 0.0
+    return v, q
+
+
+def state_visitation(mdp: TabularMDP, logits: np.ndarray) -> np.ndarray:
+    """Discounted visitation ``d(s) = sum_t gamma^t Pr(s_t = s)`` from ``s_0 ~ mu``.
+
+    Not normalized: with ``gamma = 1`` it is the expected number of visits per episode. Terminal
+    states count 0, because no action is taken there.
+
+    Returns:
+        ``(n_states,)``.
+    """
+    pi = softmax_policy(_check_logits(mdp, logits))
+    system, live = _transient_system(mdp, pi)
+    d = np.zeros(mdp.n_states)
+    d[live] = np.linalg.solve(system.T, mdp.initial[live])
+    return d
+
+
+def exact_policy_gradient(mdp: TabularMDP, logits: np.ndarray) -> tuple[float, np.ndarray]:
+    """``eta(theta)`` and its exact gradient for the tabular softmax policy ``softmax(logits)``.
+
+    The policy-gradient theorem (lecture 03):
+    ``grad eta = sum_s d(s) sum_a pi(a|s) Q(s, a) grad log pi(a|s)``. With softmax logits,
+    ``d log pi(a|s) / d logits[s, b] = 1[a = b] - pi(b|s)``, so the gradient is
+    ``d(s) pi(a|s) A(s, a)`` at ``[s, a]``, where ``A = Q - V``.
+
+    Args:
+        mdp: the MDP; its ``gamma`` is the objective's discount (use 1 for the undiscounted
+            episodic return, in an MDP where every episode terminates).
+        logits: ``(n_states, n_actions)``.
+
+    Returns:
+        ``(eta, grad)``: ``eta = sum_s mu(s) V(s)``, a float, and ``grad`` of shape
+        ``(n_states, n_actions)``.
+    """
+    logits = _check_logits(mdp, logits)
+    pi = softmax_policy(logits)
+    v, q = policy_values(mdp, logits)
+    d = state_visitation(mdp, logits)
+    eta = float(mdp.initial @ v)
+    return eta, d[:, None] * pi * (q - v[:, None])
+
+
+def tiny_mdp(gamma: float = 1.0) -> TabularMDP:
+    """The small episodic MDP of lecture 03: three states in a line, then a terminal one.
+
+    States 0, 1, 2 and a terminal state 3; every episode starts in 0. Action 0 ("safe")
+    steps right with probability 0.8 and stays with 0.2, for a reward of -1 per step. Action 1
+    ("risky") jumps straight to the terminal state with probability 0.3 for +2, or falls back
+    to state 0 for -2. From state 2 action 0 reaches the terminal state for +3. Every policy
+    terminates with probability 1, so ``gamma = 1`` is allowed.
+    """
+    n_states, n_actions = 4, 2
+    P = np.zeros((n_states, n_actions, n_states))
+    R = np.zeros_like(P)
+    for s in range(3):
+        P[s, 0, s + 1], P[s, 0, s] = 0.8, 0.2
+        R[s, 0, s + 1], R[s, 0, s] = -1.0, -1.0
+        P[s, 1, 3], P[s, 1, 0] = 0.3, 0.7
+        R[s, 1, 3], R[s, 1, 0] = 2.0, -2.0
+    R[2, 0, 3] = 3.0
+    P[3, :, 3] = 1.0
+    terminal = np.array([False, False, False, True])
+    initial = np.array([1.0, 0.0, 0.0, 0.0])
+    return TabularMDP(P, R, gamma, terminal, initial, "tiny chain")
+
+
+def sample_episodes(mdp: TabularMDP, logits: np.ndarray, n_episodes: int,
+                    rng: np.random.Generator, max_steps: int = 1000):
+    """Run ``n_episodes`` of the softmax policy on the MDP's model, all at once.
+
+    Each episode starts from ``mu`` and runs until it enters a terminal state
+    (``terminated``) or has taken ``max_steps`` steps (``truncated``).
+
+    Returns:
+        A :class:`~rlcourse.sampling.Batch` whose ``obs`` are integer states, the episodes one
+        after another in order.
+    """
+    from rlcourse.sampling import Batch
+
+    logits = _check_logits(mdp, logits)
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) \
+            or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+    pi = softmax_policy(logits)
+    cum_pi = np.cumsum(pi, axis=1)
+    cum_p = np.cumsum(mdp.P, axis=2)
+    state = rng.choice(mdp.n_states, size=n_episodes, p=mdp.initial)
+    alive = ~mdp.terminal[state]
+    columns = {k: [] for k in ("episode", "obs", "actions", "rewards", "terminated",
+                               "truncated", "next_obs", "timesteps")}
+    for t in range(max_steps):
+        if not alive.any():
+            break
+        idx = np.flatnonzero(alive)
+        s = state[idx]
+        a = np.minimum((rng.random(len(idx))[:, None] > cum_pi[s]).sum(axis=1), mdp.n_actions - 1)
+        s_next = np.minimum((rng.random(len(idx))[:, None] > cum_p[s, a]).sum(axis=1),
+                            mdp.n_states - 1)
+        terminated = mdp.terminal[s_next]
+        truncated = ~terminated & (t == max_steps - 1)
+        for key, value in (("episode", idx), ("obs", s), ("actions", a),
+                           ("rewards", mdp.R[s, a, s_next]), ("terminated", terminated),
+                           ("truncated", truncated), ("next_obs", s_next),
+                           ("timesteps", np.full(len(idx), t))):
+            columns[key].append(value)
+        state[idx] = s_next
+        alive[idx] = ~terminated
+    flat = {k: np.concatenate(v) if v else np.zeros(0) for k, v in columns.items()}
+    order = np.lexsort((flat["timesteps"], flat["episode"]))  # episode by episode, in time
+    flat = {k: v[order] for k, v in flat.items()}
+    ends = flat["terminated"] | flat["truncated"]
+    episode_returns = np.add.reduceat(flat["rewards"], np.flatnonzero(
+        np.r_[True, ends[:-1]])) if len(ends) else np.zeros(0)
+    return Batch(obs=flat["obs"].astype(np.int64), actions=flat["actions"].astype(np.int64),
+                 rewards=flat["rewards"].astype(np.float64),
+                 terminated=flat["terminated"].astype(bool),
+                 truncated=flat["truncated"].astype(bool),
+                 next_obs=flat["next_obs"].astype(np.int64),
+                 timesteps=flat["timesteps"].astype(np.int64),
+                 episode_returns=np.asarray(episode_returns, dtype=np.float64))

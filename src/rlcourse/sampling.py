@@ -14,7 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Trajectory", "fast_mode", "seed_everything"]
+from rlcourse.bridge import Portable
+
+__all__ = ["Batch", "Trajectory", "fast_mode", "seed_everything"]
 
 
 def fast_mode() -> bool:
@@ -78,3 +80,56 @@ class Trajectory:
     def length(self) -> int:
         """Number of steps ``T``."""
         return len(self)
+
+
+@dataclass
+class Batch(Portable):
+    """Steps from several episodes, one after another, as policy-gradient methods collect them.
+
+    With ``T`` the number of steps in the batch, every field is indexed by step ``t``. An
+    episode ends at step ``t`` when ``terminated[t]`` or ``truncated[t]`` is ``True``, and the
+    next step (if any) starts a new episode. The last step of a batch always ends an episode:
+    a batch cut short in the middle of an episode marks that step ``truncated``, because the
+    episode did not reach a terminal state.
+
+    Attributes:
+        obs: ``(T, *obs_shape)``; integer states for a tabular MDP.
+        actions: ``(T, *action_shape)``; ``actions[t]`` was taken in ``obs[t]``.
+        rewards: ``(T,)`` float.
+        terminated: ``(T,)`` bool, ``True`` where step ``t`` entered a terminal state.
+        truncated: ``(T,)`` bool, ``True`` where the episode was cut off after step ``t``.
+        next_obs: ``(T, *obs_shape)``, the observation step ``t`` returned, before any reset:
+            at an episode's last step it is that episode's final observation.
+        timesteps: ``(T,)`` int, the step's index within its episode (0 at each start).
+        episode_returns: ``(n,)`` the undiscounted return of each episode that ended by itself
+            (terminated, or truncated by the env's time limit), in order. An episode the
+            batch cut short is not in it.
+    """
+
+    obs: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    next_obs: np.ndarray
+    timesteps: np.ndarray
+    episode_returns: np.ndarray
+
+    def __len__(self) -> int:
+        return int(np.shape(self.rewards)[0])
+
+    def portable_args(self) -> dict:
+        """Rebuilds the same batch on the other side of the grader's bridge."""
+        return {name: getattr(self, name) for name in (
+            "obs", "actions", "rewards", "terminated", "truncated", "next_obs", "timesteps",
+            "episode_returns")}
+
+    @property
+    def ends(self) -> np.ndarray:
+        """``(T,)`` bool: ``terminated | truncated``, where each episode in the batch ends."""
+        return np.asarray(self.terminated, dtype=bool) | np.asarray(self.truncated, dtype=bool)
+
+    @property
+    def n_episodes(self) -> int:
+        """How many episodes (whole or cut short) the batch holds."""
+        return int(self.ends.sum())

@@ -159,20 +159,24 @@ _NOT_DONE = ("{describe} raised NotImplementedError: the exercise is not done ye
 
 
 def gradient(make: Callable, params: list, method: str, method_args: tuple,
-             describe: str) -> tuple:
-    """Autograd gradients of ``sum(make(*params).method(*method_args))`` w.r.t. ``params``.
+             describe: str, extra_args: tuple = ()) -> tuple:
+    """Autograd gradients of ``sum(make(*params, *extra_args).method(*method_args))`` w.r.t.
+    ``params``.
 
     Runs where the student's code runs: here in a notebook, in the kernel under the grader.
-    A parameter with no gradient path gives ``None``.
+    A parameter with no gradient path gives ``None``. ``extra_args`` are passed after the
+    parameters and not differentiated (counts, flags).
     """
     from rlcourse.bridge import RemoteCallable
 
     if isinstance(make, RemoteCallable):
-        return call(make.gradient, tuple(params), method, tuple(method_args), describe=describe)
+        return call(make.gradient, tuple(params), method, tuple(method_args), tuple(extra_args),
+                    describe=describe)
     import torch
 
     leaves = [p.detach().clone().requires_grad_(True) for p in params]
-    out = call(lambda: getattr(make(*leaves), method)(*method_args), describe=describe)
+    out = call(lambda: getattr(make(*leaves, *extra_args), method)(*method_args),
+               describe=describe)
     if not isinstance(out, torch.Tensor) or not out.requires_grad:
         return (None,) * len(leaves)
     return torch.autograd.grad(out.sum(), leaves, allow_unused=True)

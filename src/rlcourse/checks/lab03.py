@@ -1,0 +1,937 @@
+"""Visible checks for lab 03: policy gradients with temporal structure, baselines and advantages.
+
+Oracles, none of them the reference solution:
+
+* finite differences of the whole ``log p(tau)``, dynamics and start distribution included, for
+  the score of a trajectory;
+* the exact policy gradient of a tabular MDP (:func:`rlcourse.mdp.exact_policy_gradient`), for
+  the REINFORCE estimate and for unbiased baselines, within :data:`Z_TOL` standard errors;
+* sums written straight from the definitions (``sum_{t'} gamma^(t'-t) r_t'``,
+  ``sum_l (gamma lam)^l delta_{t+l}``), over hand-made batches with episode boundaries,
+  terminations and truncations in the middle;
+* closed forms: gamma = 0, single steps, constant rewards; GAE with lambda = 0 and 1;
+* a replay of the env for ``collect_batch``, step by step.
+
+When an answer is wrong, the checks compare it with the answers of known mistakes and name the
+one it matches.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+
+from rlcourse.bridge import Portable
+from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks.lab01 import RecordSeeds
+from rlcourse.checks.lab02 import close, diagnose, first_mismatch
+from rlcourse.mdp import (
+    TabularMDP,
+    exact_policy_gradient,
+    sample_episodes,
+    softmax_policy,
+    tiny_mdp,
+)
+from rlcourse.sampling import Batch
+
+Z_TOL = 5.0  # statistical checks: estimates must lie within 5 standard errors
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.split(".")[0] == "torch"
+
+
+def _array(value, describe: str, shape: tuple[int, ...]) -> np.ndarray:
+    """The student's answer as a float array of the expected shape, or a failure that says so."""
+    if _is_torch(value):
+        value = value.detach().cpu().numpy()
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        fail(f"{describe} returned a {type(value).__name__}; return a numpy array of shape "
+             f"{shape}")
+    if array.shape != shape:
+        fail(f"{describe} returned shape {array.shape}; expected {shape}")
+    if not np.isfinite(array).all():
+        fail(f"{describe} returned non-finite values at {np.argwhere(~np.isfinite(array))[0]}")
+    return array
+
+
+# ---------------------------------------------------------------------------------------------
+# Batches the checks hand out: hand-made, with every kind of episode boundary
+# ---------------------------------------------------------------------------------------------
+
+
+def boundary_batch(rng: np.random.Generator, lengths=(3, 4, 1, 3), kinds="tTtc",
+                   obs_dim: int = 0) -> Batch:
+    """Episodes of the given lengths end to end; each ends as ``kinds`` says.
+
+    ``"t"`` terminated, ``"T"`` truncated by a time limit, ``"c"`` cut by the end of the batch
+    (also truncated, and not in ``episode_returns``). Integer states when ``obs_dim`` is 0.
+    """
+    steps = int(sum(lengths))
+    rewards = np.round(rng.normal(size=steps), 3)
+    terminated = np.zeros(steps, dtype=bool)
+    truncated = np.zeros(steps, dtype=bool)
+    timesteps = np.concatenate([np.arange(n) for n in lengths])
+    ends = np.cumsum(lengths) - 1
+    for end, kind in zip(ends, kinds):
+        (terminated if kind == "t" else truncated)[end] = True
+    returns = [rewards[e - n + 1:e + 1].sum() for e, n, k in zip(ends, lengths, kinds) if k != "c"]
+    shape = (steps,) if obs_dim == 0 else (steps, obs_dim)
+    obs = rng.integers(0, 4, size=shape) if obs_dim == 0 else rng.normal(size=shape)
+    return Batch(obs=obs, actions=rng.integers(0, 2, size=steps), rewards=rewards,
+                 terminated=terminated, truncated=truncated,
+                 next_obs=rng.integers(0, 4, size=shape) if obs_dim == 0 else rng.normal(size=shape),
+                 timesteps=timesteps, episode_returns=np.array(returns, dtype=np.float64))
+
+
+def episode_ranges(ends: np.ndarray) -> list[tuple[int, int]]:
+    """``[(first, last), ...]`` step indices of each episode."""
+    last = np.flatnonzero(ends)
+    first = np.r_[0, last[:-1] + 1]
+    return [(int(a), int(b)) for a, b in zip(first, last)]
+
+
+def describe_boundaries(batch: Batch) -> str:
+    parts = []
+    for first, last in episode_ranges(batch.ends):
+        how = "terminated" if batch.terminated[last] else "truncated"
+        parts.append(f"steps {first}..{last} ({how})")
+    return "episodes: " + ", ".join(parts)
+
+
+def _step_arrays(batch: Batch) -> tuple:
+    return (np.asarray(batch.rewards), np.asarray(batch.terminated), np.asarray(batch.truncated))
+
+
+# ---------------------------------------------------------------------------------------------
+# (a) trajectory_score and tabular_pg_estimate
+# ---------------------------------------------------------------------------------------------
+
+
+def log_p_trajectory(mdp: TabularMDP, logits: np.ndarray, states, actions, next_states) -> float:
+    """``log mu(s_0) + sum_t log pi(a_t|s_t) + sum_t log P(s_{t+1}|s_t, a_t)``: everything."""
+    pi = softmax_policy(logits)
+    total = math.log(mdp.initial[states[0]])
+    for s, a, s_next in zip(states, actions, next_states):
+        total += math.log(pi[s, a]) + math.log(mdp.P[s, a, s_next])
+    return total
+
+
+def fd_trajectory_score(mdp, logits, states, actions, next_states, eps=1e-6) -> np.ndarray:
+    """Central finite differences of the whole ``log p(tau)`` with respect to the logits."""
+    grad = np.zeros_like(logits)
+    for index in np.ndindex(logits.shape):
+        up, down = logits.copy(), logits.copy()
+        up[index] += eps
+        down[index] -= eps
+        grad[index] = (log_p_trajectory(mdp, up, states, actions, next_states)
+                       - log_p_trajectory(mdp, down, states, actions, next_states)) / (2 * eps)
+    return grad
+
+
+def score_mistakes(logits, states, actions) -> list[tuple[np.ndarray, str]]:
+    pi = softmax_policy(logits)
+    n_actions = logits.shape[1]
+    per_step = np.eye(n_actions)[actions] - pi[states]
+    right = np.zeros_like(logits)
+    np.add.at(right, states, per_step)
+    buffered = np.zeros_like(logits)
+    buffered[states] += per_step          # numpy keeps one write per repeated index
+    onehot = np.zeros_like(logits)
+    np.add.at(onehot, states, np.eye(n_actions)[actions])
+    return [
+        (-right, "It has the wrong sign: d log pi(a|s) / d theta[s] = onehot(a) - pi(.|s)"),
+        (buffered, "A state visited several times must add the score of every visit: "
+                   "`score[states] += per_step` keeps only one of them (numpy buffers repeated "
+                   "indices); use np.add.at(score, states, per_step)"),
+        (onehot, "It is missing the log-sum-exp term: d log pi(a|s) / d theta[s, b] = "
+                 "1[a = b] - pi(b|s), so subtract softmax(theta[s])"),
+        (right / len(states), "It is the mean over steps; log p(tau) is a sum over the steps"),
+    ]
+
+
+def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np.ndarray,
+                         states, actions, next_states, what: str) -> None:
+    states, actions = np.asarray(states, dtype=np.int64), np.asarray(actions, dtype=np.int64)
+    describe = (f"trajectory_score(logits {logits.shape}, states={states.tolist()}, "
+                f"actions={actions.tolist()}) ({what})")
+    got = _array(call(trajectory_score, logits.copy(), states, actions, describe=describe),
+                 describe, logits.shape)
+    want = fd_trajectory_score(mdp, logits, states, actions, next_states)
+    if close(got, want, atol=1e-6, rtol=1e-5):
+        return
+    hint = diagnose(got, score_mistakes(logits, states, actions), atol=1e-6, rtol=1e-5)
+    fail(f"{describe} differs from finite differences of the whole log p(tau) = log mu(s_0) + "
+         f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), {first_mismatch(got, want, 1e-6, 1e-5)}. "
+         f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}")
+
+
+@register("lab03.trajectory_score")
+def check_trajectory_score(trajectory_score: Callable, *, seed: int = 0) -> int:
+    """trajectory_score(logits, states, actions) -> (n_states, n_actions)."""
+    rng = np.random.default_rng(300 + seed)
+    mdp = tiny_mdp()
+    logits = rng.normal(size=(mdp.n_states, mdp.n_actions))
+    # One step; then an episode that revisits state 0 with both actions.
+    run_trajectory_score(trajectory_score, mdp, logits, [0], [1], [3], "a single step")
+    run_trajectory_score(trajectory_score, mdp, logits, [0, 0, 0, 1, 0, 1, 2],
+                         [0, 1, 0, 1, 0, 0, 0], [0, 0, 1, 0, 1, 2, 3], "state 0 visited 4 times")
+    # Sampled episodes of a random MDP with three actions.
+    mdp = TabularMDP.random(5, 3, gamma=1.0, seed=seed, n_terminal=1)
+    logits = rng.normal(size=(5, 3))
+    batch = sample_episodes(mdp, logits, 3, rng, max_steps=30)
+    for first, last in episode_ranges(batch.ends):
+        sl = slice(first, last + 1)
+        run_trajectory_score(trajectory_score, mdp, logits, batch.obs[sl], batch.actions[sl],
+                             batch.next_obs[sl], f"a sampled episode of {mdp.name}")
+    return 2 + len(episode_ranges(batch.ends))
+
+
+def per_episode_estimates(logits: np.ndarray, batch: Batch, weights: np.ndarray) -> np.ndarray:
+    """``(N, n_states * n_actions)``: ``sum_t w_t grad log pi(a_t|s_t)`` per episode."""
+    pi = softmax_policy(logits)
+    n_states, n_actions = logits.shape
+    per_step = np.zeros((len(batch), n_states, n_actions))
+    per_step[np.arange(len(batch)), batch.obs] = \
+        (np.eye(n_actions)[batch.actions] - pi[batch.obs]) * weights[:, None]
+    starts = np.flatnonzero(np.r_[True, batch.ends[:-1]])
+    return np.add.reduceat(per_step.reshape(len(batch), -1), starts, axis=0)
+
+
+def returns_per_step(batch: Batch) -> np.ndarray:
+    """``R(tau)`` of each step's episode, from the definition."""
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        out[first:last + 1] = batch.rewards[first:last + 1].sum()
+    return out
+
+
+def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.ndarray,
+                    batch: Batch, weights: np.ndarray, what: str) -> np.ndarray:
+    describe = (f"tabular_pg_estimate(logits {logits.shape}, batch of {batch.n_episodes} "
+                f"episodes and {len(batch)} steps, weights {what})")
+    got = _array(call(tabular_pg_estimate, logits.copy(), batch, weights.copy(),
+                      describe=describe), describe, logits.shape)
+    per_episode = per_episode_estimates(logits, batch, weights)
+    want = per_episode.mean(axis=0).reshape(logits.shape)
+    if close(got, want, atol=1e-8, rtol=1e-6):
+        return got
+    total = per_episode.sum(axis=0).reshape(logits.shape)
+    hint = diagnose(got, [
+        (total / len(batch), f"It is divided by the number of steps T = {len(batch)}: the "
+                             "estimate sums over the steps of each episode and averages over "
+                             f"episodes, so divide by N = batch.n_episodes = {batch.n_episodes}"),
+        (total, f"It is not averaged over the episodes: divide the sum by N = batch.n_episodes "
+                f"= {batch.n_episodes}"),
+        (-want, "It has the wrong sign"),
+    ])
+    fail(f"{describe} should be (1/N) sum_t weights[t] grad log pi(a_t|s_t) with "
+         f"N = {batch.n_episodes}, but differs {first_mismatch(got, want)}. {hint or ''}")
+
+
+@register("lab03.tabular_pg_estimate")
+def check_tabular_pg_estimate(tabular_pg_estimate: Callable, *, seed: int = 0) -> int:
+    """tabular_pg_estimate(logits, batch, weights) -> (n_states, n_actions)."""
+    rng = np.random.default_rng(310 + seed)
+    mdp = tiny_mdp()
+    logits = rng.normal(scale=0.5, size=(mdp.n_states, mdp.n_actions))
+    # Exact arithmetic on a small batch with arbitrary weights.
+    batch = sample_episodes(mdp, logits, 5, rng)
+    run_pg_estimate(tabular_pg_estimate, mdp, logits, batch, rng.normal(size=len(batch)),
+                    "drawn at random")
+    # REINFORCE is unbiased: within Z_TOL standard errors of the exact policy gradient.
+    n_episodes = 4000
+    batch = sample_episodes(mdp, logits, n_episodes, rng)
+    weights = returns_per_step(batch)
+    got = run_pg_estimate(tabular_pg_estimate, mdp, logits, batch, weights, "R(tau)")
+    _, exact = exact_policy_gradient(mdp, logits)
+    se = per_episode_estimates(logits, batch, weights).std(axis=0).reshape(logits.shape) \
+        / math.sqrt(n_episodes)
+    if (np.abs(got - exact) > Z_TOL * se + 1e-9).any():
+        index = tuple(np.argwhere(np.abs(got - exact) > Z_TOL * se + 1e-9)[0])
+        fail(f"with weights R(tau), tabular_pg_estimate on {n_episodes} episodes of the tiny MDP "
+             f"gives {got[index]:.4f} at {index}, but the exact gradient is {exact[index]:.4f} "
+             f"(standard error {se[index]:.4f}, tolerance {Z_TOL:g} SE)")
+    return 2
+
+
+# ---------------------------------------------------------------------------------------------
+# (b) total_return and reward_to_go
+# ---------------------------------------------------------------------------------------------
+
+
+def rtg_definition(batch: Batch, gamma: float) -> np.ndarray:
+    """``sum_{t'=t}^{end} gamma^(t'-t) r_t'``, literally."""
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            out[t] = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, last + 1))
+    return out
+
+
+def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
+    rewards = np.asarray(batch.rewards)
+    T = len(rewards)
+    no_reset = np.array([sum(gamma ** (u - t) * rewards[u] for u in range(t, T)) for t in range(T)])
+    term_only = rtg_definition(Batch(**{**batch.portable_args(), "truncated":
+                                        np.r_[np.zeros(T - 1, bool), True]}), gamma)
+    forward = np.zeros(T)
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            forward[t] = sum(gamma ** (t - u) * rewards[u] for u in range(first, t + 1))
+    return [
+        (no_reset, "It runs past the end of each episode into the next one: restart the sum at "
+                   "every step where terminated or truncated is True"),
+        (term_only, "Only `terminated` restarts the sum: a truncated step ends its episode too, "
+                    "and the next step starts a new one"),
+        (forward, "It is reversed: it sums the rewards from the episode's start up to t; the "
+                  "reward-to-go sums from t to the episode's end (run the loop backwards)"),
+        (gamma * rtg_definition(batch, gamma), "gamma is applied one step off: the reward of "
+                                               "step t itself is not discounted, gamma^0 = 1"),
+        (returns_per_step(batch), "That is R(tau), the whole episode's return: the reward-to-go "
+                                  "leaves out the rewards before t"),
+    ]
+
+
+def run_returns(fn: Callable, name: str, batch: Batch, gamma: float | None, what: str,
+                want: np.ndarray, mistakes: list) -> None:
+    args = [a.copy() for a in _step_arrays(batch)]
+    shown = "" if gamma is None else f", gamma={gamma}"
+    describe = f"{name}(rewards, terminated, truncated{shown}) on {what}"
+    extra = () if gamma is None else (gamma,)
+    got = _array(call(fn, *args, *extra, describe=describe), describe, (len(batch),))
+    if close(got, want):
+        return
+    hint = diagnose(got, mistakes)
+    fail(f"{describe} [{describe_boundaries(batch)}; rewards={np.asarray(batch.rewards).tolist()}] "
+         f"is wrong {first_mismatch(got, want)}. {hint or ''}")
+
+
+@register("lab03.reward_to_go")
+def check_reward_to_go(reward_to_go: Callable, *, seed: int = 0) -> int:
+    """reward_to_go(rewards, terminated, truncated, gamma) -> (T,)."""
+    rng = np.random.default_rng(320 + seed)
+    cases = [
+        (boundary_batch(rng, (1,), "t"), 0.9, "a single terminated step"),
+        (boundary_batch(rng, (4, 3), "tc"), 0.0, "gamma = 0"),
+        (boundary_batch(rng, (3, 4, 1, 3), "tTtc"), 1.0, "four episodes (undiscounted)"),
+        (boundary_batch(rng, (2, 5, 2, 4), "Tttc"), 0.9, "four episodes"),
+    ]
+    constant = boundary_batch(rng, (6,), "t")
+    constant.rewards = np.ones(6)
+    cases.append((constant, 0.5, "constant rewards 1, six steps"))
+    for batch, gamma, what in cases:
+        want = rtg_definition(batch, gamma)
+        run_returns(reward_to_go, "reward_to_go", batch, gamma, what, want,
+                    rtg_mistakes(batch, gamma))
+    # Closed form for constant rewards: (1 - gamma^(L - t)) / (1 - gamma).
+    want = (1 - 0.5 ** (6 - np.arange(6))) / (1 - 0.5)
+    assert np.allclose(rtg_definition(constant, 0.5), want)
+    return len(cases)
+
+
+@register("lab03.total_return")
+def check_total_return(total_return: Callable, *, seed: int = 0) -> int:
+    """total_return(rewards, terminated, truncated) -> (T,)."""
+    rng = np.random.default_rng(330 + seed)
+    cases = [
+        (boundary_batch(rng, (1,), "t"), "a single terminated step"),
+        (boundary_batch(rng, (3, 4, 1, 3), "tTtc"), "four episodes"),
+        (boundary_batch(rng, (5, 2, 3), "Ttt"), "three episodes"),
+    ]
+    for batch, what in cases:
+        T = len(batch)
+        want = returns_per_step(batch)
+        mistakes = [
+            (rtg_definition(batch, 1.0), "That is the reward-to-go: total_return gives every "
+                                         "step of an episode the same R(tau), its whole return"),
+            (np.full(T, np.sum(batch.rewards)), "It sums the whole batch: R(tau) is the sum over "
+                                                "the step's own episode only"),
+            (returns_per_step(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True])),
+             "Only `terminated` ends an episode in your code: a truncated step ends one too"),
+        ]
+        run_returns(total_return, "total_return", batch, None, what, want, mistakes)
+    return len(cases)
+
+
+# ---------------------------------------------------------------------------------------------
+# (c) pg_loss
+# ---------------------------------------------------------------------------------------------
+
+
+@register("lab03.pg_loss")
+def check_pg_loss(pg_loss: Callable, *, seed: int = 0) -> int:
+    """pg_loss(logp, advantages, n_episodes) -> 0-d tensor, gradient -A/N with respect to logp."""
+    import torch
+
+    rng = np.random.default_rng(340 + seed)
+    cases = 0
+    for T, n_episodes in ((7, 3), (1, 1), (12, 4)):
+        logp = torch.tensor(-rng.uniform(0.1, 2.0, size=T))
+        advantages = torch.tensor(rng.normal(size=T))
+        describe = f"pg_loss(logp ({T},), advantages ({T},), n_episodes={n_episodes})"
+        out = call(pg_loss, logp.clone(), advantages.clone(), n_episodes, describe=describe)
+        if not _is_torch(out):
+            fail(f"{describe} returned a {type(out).__name__}; return a 0-d torch tensor, so "
+                 "that loss.backward() can reach the policy")
+        if out.numel() != 1:
+            fail(f"{describe} returned shape {tuple(out.shape)}; the loss is one number")
+        got = float(out.detach().reshape(()))
+        total = float((logp * advantages).sum())
+        want = -total / n_episodes
+        if not math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9):
+            hint = diagnose(np.array(got), [
+                (np.array(total / n_episodes), "It has the wrong sign: optimizers minimize, so "
+                                               "the loss is minus the objective's surrogate"),
+                (np.array(-total / T), f"It is the mean over all T = {T} steps: the estimator "
+                                       "sums over the steps of each episode, so divide the sum "
+                                       f"by n_episodes = {n_episodes}"),
+                (np.array(-total), f"It is not divided by n_episodes = {n_episodes}"),
+                (np.array(total / T), "It has the wrong sign, and divides by T instead of "
+                                      "n_episodes"),
+            ], atol=1e-9, rtol=1e-6)
+            fail(f"{describe} is {got:.6g}; expected -(1/N) sum_t logp[t] advantages[t] = "
+                 f"{want:.6g}. {hint or ''}")
+        grads = gradient(pg_loss, [logp, advantages], "sum", (), describe=describe,
+                         extra_args=(n_episodes,))
+        if grads[0] is None:
+            fail(f"{describe} has no gradient path to logp: build it from logp with torch "
+                 "operations (no .item(), numpy or .detach() on logp)")
+        g_logp = np.asarray(grads[0].detach(), dtype=np.float64)
+        want_grad = -advantages.numpy() / n_episodes
+        if not close(g_logp, want_grad):
+            fail(f"{describe}: d loss / d logp should be -advantages / n_episodes, "
+                 f"{first_mismatch(g_logp, want_grad)}")
+        if grads[1] is not None and np.abs(np.asarray(grads[1].detach())).max() > 0:
+            fail(f"{describe}: gradients flow into `advantages` (d loss / d advantages = "
+                 f"{np.asarray(grads[1].detach()).round(4).tolist()}). The advantages are fixed "
+                 "weights: use advantages.detach(), or a value network would be trained by the "
+                 "policy's loss")
+        cases += 1
+    return cases
+
+
+# ---------------------------------------------------------------------------------------------
+# (d) baselines
+# ---------------------------------------------------------------------------------------------
+
+
+def group_means(keys: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Entry t: the mean of ``values`` over the steps whose key equals ``keys[t]``."""
+    out = np.zeros(len(values))
+    for key in np.unique(keys, axis=0):
+        mask = np.all(keys.reshape(len(keys), -1) == np.reshape(key, -1), axis=1)
+        out[mask] = values[mask].mean()
+    return out
+
+
+def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, extra: tuple,
+                 key: np.ndarray, key_name: str) -> np.ndarray:
+    describe = f"{name}(batch of {len(batch)} steps, returns{''.join(', ' + str(e) for e in extra)})"
+    got = _array(call(fn, batch, returns.copy(), *extra, describe=describe), describe,
+                 (len(batch),))
+    # A baseline may depend on what it is fitted to, never on the action taken at the step.
+    for k in np.unique(key):
+        same = np.flatnonzero(key == k)
+        if len(same) > 1 and not np.allclose(got[same], got[same[0]], atol=1e-9):
+            i = same[~np.isclose(got[same], got[same[0]], atol=1e-9)][0]
+            j = same[0]
+            action_note = (" They took different actions: a baseline that depends on the action "
+                           "biases the gradient" if batch.actions[i] != batch.actions[j] else "")
+            fail(f"{describe} gives {got[j]:.4g} at step {j} and {got[i]:.4g} at step {i}, which "
+                 f"share {key_name} = {k}; b must take one value per {key_name}.{action_note}. "
+                 f"Average the returns of every step with that {key_name}")
+    want = group_means(key, returns)
+    if not close(got, want):
+        pair = key * 10 + np.asarray(batch.actions)
+        hint = diagnose(got, [
+            (np.full(len(batch), returns.mean()), f"It is one constant, the mean of all returns: "
+                                                  f"average per {key_name}"),
+            (group_means(pair, returns), f"It averages per ({key_name}, action) pair: the "
+                                         "baseline must not depend on the action"),
+        ])
+        fail(f"{describe}: entry t should be the mean of returns over the steps with the same "
+             f"{key_name}, {first_mismatch(got, want)}. {hint or ''}")
+    return got
+
+
+def unbiased_with_baseline(fn: Callable, name: str, extra: tuple, seed: int) -> None:
+    """The tiny MDP: reward-to-go minus the student's baseline is within Z_TOL SE of exact."""
+    rng = np.random.default_rng(seed)
+    mdp = tiny_mdp()
+    logits = rng.normal(scale=0.5, size=(mdp.n_states, mdp.n_actions))
+    n_episodes = 4000
+    batch = sample_episodes(mdp, logits, n_episodes, rng)
+    rtg = rtg_definition_fast(batch, 1.0)
+    describe = f"{name}(batch of {n_episodes} tiny-MDP episodes, reward-to-go{''.join(', ' + str(e) for e in extra)})"
+    b = _array(call(fn, batch, rtg.copy(), *extra, describe=describe), describe, (len(batch),))
+    terms = per_episode_estimates(logits, batch, rtg - b)
+    got = terms.mean(axis=0).reshape(logits.shape)
+    se = terms.std(axis=0).reshape(logits.shape) / math.sqrt(n_episodes)
+    _, exact = exact_policy_gradient(mdp, logits)
+    bad = np.abs(got - exact) > Z_TOL * se + 1e-9
+    if bad.any():
+        index = tuple(np.argwhere(bad)[0])
+        fail(f"with reward-to-go minus your {name} as weights, the policy-gradient estimate on "
+             f"{n_episodes} episodes of the tiny MDP is {got[index]:.4f} at {index}, but the "
+             f"exact gradient is {exact[index]:.4f} (SE {se[index]:.4f}, tolerance {Z_TOL:g} SE): "
+             "the baseline biases the gradient. It must not depend on the action")
+
+
+def rtg_definition_fast(batch: Batch, gamma: float) -> np.ndarray:
+    """The reward-to-go by a backward pass, for large batches (checked against the definition)."""
+    out = np.zeros(len(batch))
+    running = 0.0
+    ends = batch.ends
+    for t in range(len(batch) - 1, -1, -1):
+        running = batch.rewards[t] + (0.0 if ends[t] else gamma * running)
+        out[t] = running
+    return out
+
+
+@register("lab03.time_baseline")
+def check_time_baseline(time_baseline: Callable, *, seed: int = 0) -> int:
+    """time_baseline(batch, returns) -> (T,)."""
+    rng = np.random.default_rng(350 + seed)
+    batch = boundary_batch(rng, (3, 4, 1, 5, 4), "tTttc")
+    returns = rng.normal(size=len(batch))
+    run_baseline(time_baseline, "time_baseline", batch, returns, (), np.asarray(batch.timesteps),
+                 "timesteps")
+    unbiased_with_baseline(time_baseline, "time_baseline", (), 351 + seed)
+    return 2
+
+
+@register("lab03.state_baseline")
+def check_state_baseline(state_baseline: Callable, *, seed: int = 0) -> int:
+    """state_baseline(batch, returns, n_states) -> (T,)."""
+    rng = np.random.default_rng(360 + seed)
+    batch = boundary_batch(rng, (3, 4, 1, 5, 4), "tTttc")
+    returns = rng.normal(size=len(batch))
+    run_baseline(state_baseline, "state_baseline", batch, returns, (4,), np.asarray(batch.obs),
+                 "state")
+    # States that never appear must not break it (n_states larger than what was visited).
+    run_baseline(state_baseline, "state_baseline", batch, returns, (9,), np.asarray(batch.obs),
+                 "state")
+    unbiased_with_baseline(state_baseline, "state_baseline", (4,), 361 + seed)
+    return 3
+
+
+# ---------------------------------------------------------------------------------------------
+# (e) td_residuals, kstep_advantages, gae
+# ---------------------------------------------------------------------------------------------
+
+
+def value_batch(rng: np.random.Generator, lengths=(3, 4, 1, 3), kinds="tTtc") -> tuple:
+    """A boundary batch with values and next values. Next values are non-zero at every
+    episode end, terminations included: a network's output for a terminal observation is not
+    0, so only the code can make it count as 0."""
+    batch = boundary_batch(rng, lengths, kinds)
+    values = np.round(rng.normal(size=len(batch)), 3)
+    next_values = np.round(rng.normal(size=len(batch)), 3)
+    # Inside an episode s_{t+1} is the next step's observation, so V agrees there.
+    inside = ~batch.ends
+    next_values[:-1][inside[:-1]] = values[1:][inside[:-1]]
+    return batch, values, next_values
+
+
+def deltas_definition(batch, values, next_values, gamma) -> np.ndarray:
+    return np.array([batch.rewards[t] + (0.0 if batch.terminated[t] else gamma * next_values[t])
+                     - values[t] for t in range(len(batch))])
+
+
+def gae_definition(batch, values, next_values, gamma, lam) -> np.ndarray:
+    """``sum_{l=0}^{end-t} (gamma lam)^l delta_{t+l}``, literally."""
+    deltas = deltas_definition(batch, values, next_values, gamma)
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            out[t] = sum((gamma * lam) ** (u - t) * deltas[u] for u in range(t, last + 1))
+    return out
+
+
+def kstep_definition(batch, values, next_values, gamma, k) -> np.ndarray:
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            u_end = min(t + k - 1, last)
+            partial = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, u_end + 1))
+            if not batch.terminated[u_end]:
+                partial += gamma ** (u_end - t + 1) * next_values[u_end]
+            out[t] = partial - values[t]
+    return out
+
+
+def _variant(batch: Batch, **changes) -> Batch:
+    return Batch(**{**batch.portable_args(), **changes})
+
+
+def advantage_mistakes(batch, values, next_values, gamma, solver) -> list[tuple[np.ndarray, str]]:
+    """Answers of the usual boundary mistakes, computed by ``solver(batch, ...)``."""
+    T = len(batch)
+    never_terminal = _variant(batch, terminated=np.zeros(T, bool), truncated=batch.ends)
+    all_terminal = _variant(batch, terminated=batch.ends, truncated=np.zeros(T, bool))
+    one_episode = _variant(batch, terminated=np.r_[np.zeros(T - 1, bool), batch.terminated[-1]],
+                           truncated=np.r_[np.zeros(T - 1, bool), batch.truncated[-1]])
+    term_steps = [int(t) for t in np.flatnonzero(batch.terminated)]
+    trunc_steps = [int(t) for t in np.flatnonzero(batch.truncated)]
+    return [
+        (solver(never_terminal, values, next_values, gamma),
+         f"It bootstraps through terminal states (terminated at steps {term_steps}): a terminal "
+         "state is worth 0, so drop gamma V(s_t+1) there"),
+        (solver(all_terminal, values, next_values, gamma),
+         f"It treats truncation as termination (truncated at steps {trunc_steps}): a time limit "
+         "or the end of the batch is not a terminal state, so bootstrap with gamma V(s_t+1) there"),
+        (solver(one_episode, values, next_values, gamma),
+         "It runs across episode boundaries: the next step after terminated or truncated belongs "
+         "to another episode, so restart the backward pass there"),
+    ]
+
+
+def run_advantage(fn: Callable, name: str, batch: Batch, values, next_values, extra: tuple,
+                  shown: str, want: np.ndarray, mistakes: list) -> None:
+    rewards, terminated, truncated = _step_arrays(batch)
+    if name == "td_residuals":
+        args = (rewards.copy(), values.copy(), next_values.copy(), terminated.copy())
+        signature = "rewards, values, next_values, terminated"
+    else:
+        args = (rewards.copy(), values.copy(), next_values.copy(), terminated.copy(),
+                truncated.copy())
+        signature = "rewards, values, next_values, terminated, truncated"
+    describe = f"{name}({signature}, {shown})"
+    got = _array(call(fn, *args, *extra, describe=describe), describe, (len(batch),))
+    if close(got, want):
+        return
+    hint = diagnose(got, mistakes)
+    fail(f"{describe} [{describe_boundaries(batch)}] is wrong {first_mismatch(got, want)}. "
+         f"{hint or ''}")
+
+
+@register("lab03.td_residuals")
+def check_td_residuals(td_residuals: Callable, *, seed: int = 0) -> int:
+    """td_residuals(rewards, values, next_values, terminated, gamma) -> (T,)."""
+    rng = np.random.default_rng(370 + seed)
+    cases = 0
+    for gamma, lengths, kinds in ((0.9, (3, 4, 1, 3), "tTtc"), (0.0, (2, 2), "tc"),
+                                  (1.0, (1, 5), "Tt")):
+        batch, values, next_values = value_batch(rng, lengths, kinds)
+        want = deltas_definition(batch, values, next_values, gamma)
+
+        def solver(b, v, nv, g):
+            return deltas_definition(b, v, nv, g)
+
+        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver)[:1] + [
+            (deltas_definition(batch, values, next_values, 1.0),
+             "gamma is missing: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
+            (np.asarray(batch.rewards) + gamma * values - next_values,
+             "values and next_values are swapped: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
+        ]
+        run_advantage(td_residuals, "td_residuals", batch, values, next_values, (gamma,),
+                      f"gamma={gamma}", want, mistakes)
+        cases += 1
+    return cases
+
+
+@register("lab03.gae")
+def check_gae(gae: Callable, *, seed: int = 0) -> int:
+    """gae(rewards, values, next_values, terminated, truncated, gamma, lam) -> (T,)."""
+    rng = np.random.default_rng(380 + seed)
+    cases = 0
+    for gamma, lam, lengths, kinds in ((0.9, 0.8, (3, 4, 1, 3), "tTtc"),
+                                       (0.99, 0.95, (5, 2, 4), "Ttc"),
+                                       (0.9, 0.0, (3, 3), "tT"),
+                                       (0.95, 1.0, (4, 1, 3), "ttt"),
+                                       (0.8, 0.5, (1,), "c")):
+        batch, values, next_values = value_batch(rng, lengths, kinds)
+        want = gae_definition(batch, values, next_values, gamma, lam)
+
+        def solver(b, v, nv, g, lam=lam):
+            return gae_definition(b, v, nv, g, lam)
+
+        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
+            (_gae_across(batch, values, next_values, gamma, lam),
+             "It runs across episode boundaries: the next step after terminated or truncated "
+             "belongs to another episode, so restart the backward pass there"),
+            (_gae_decay(batch, values, next_values, gamma, lam),
+             "Each step decays by lambda instead of gamma * lambda: A_t = delta_t + gamma lam "
+             "A_t+1"),
+        ]
+        shown = f"gamma={gamma}, lam={lam}"
+        run_advantage(gae, "gae", batch, values, next_values, (gamma, lam), shown, want,
+                      mistakes)
+        cases += 1
+        # The two ends of lambda, as properties.
+        if lam == 0.0:
+            assert close(want, deltas_definition(batch, values, next_values, gamma))
+        if lam == 1.0 and not batch.truncated.any():
+            assert close(want, rtg_definition(batch, gamma) - values)
+    return cases
+
+
+def _gae_across(batch, values, next_values, gamma, lam) -> np.ndarray:
+    """GAE whose backward pass never restarts (the deltas themselves are right)."""
+    deltas = deltas_definition(batch, values, next_values, gamma)
+    return np.array([sum((gamma * lam) ** (u - t) * deltas[u] for u in range(t, len(deltas)))
+                     for t in range(len(deltas))])
+
+
+def _gae_decay(batch, values, next_values, gamma, lam) -> np.ndarray:
+    deltas = deltas_definition(batch, values, next_values, gamma)
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            out[t] = sum(lam ** (u - t) * deltas[u] for u in range(t, last + 1))
+    return out
+
+
+@register("lab03.kstep_advantages")
+def check_kstep_advantages(kstep_advantages: Callable, *, seed: int = 0) -> int:
+    """kstep_advantages(rewards, values, next_values, terminated, truncated, gamma, k) -> (T,)."""
+    rng = np.random.default_rng(390 + seed)
+    cases = 0
+    for gamma, k, lengths, kinds in ((0.9, 2, (3, 4, 1, 3), "tTtc"), (0.99, 5, (7, 3, 6), "tTc"),
+                                     (0.9, 1, (3, 2), "Tt"), (0.8, 20, (4, 3), "tc")):
+        batch, values, next_values = value_batch(rng, lengths, kinds)
+        want = kstep_definition(batch, values, next_values, gamma, k)
+
+        def solver(b, v, nv, g, k=k):
+            return kstep_definition(b, v, nv, g, k)
+
+        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
+            (kstep_definition(batch, values, next_values, gamma, k - 1) if k > 1 else want + 1e9,
+             f"It sums k - 1 = {k - 1} rewards before bootstrapping; sum k = {k}"),
+            (kstep_definition(batch, values, next_values, gamma, k + 1),
+             f"It sums k + 1 = {k + 1} rewards before bootstrapping; sum k = {k}"),
+        ]
+        shown = f"gamma={gamma}, k={k}"
+        run_advantage(kstep_advantages, "kstep_advantages", batch, values, next_values,
+                      (gamma, k), shown, want, mistakes)
+        cases += 1
+        if k == 1:
+            assert close(want, deltas_definition(batch, values, next_values, gamma))
+        if k >= len(batch):
+            assert close(want, gae_definition(batch, values, next_values, gamma, 1.0))
+    return cases
+
+
+# ---------------------------------------------------------------------------------------------
+# (f) collect_batch
+# ---------------------------------------------------------------------------------------------
+
+
+class HashPolicy(Portable):
+    """A deterministic policy whose action is a pseudo-random function of the observation.
+
+    Its answers look random, so episodes vary, yet anyone can recompute them from ``obs``.
+    ``n_calls`` counts ``act`` calls.
+    """
+
+    sync = ("n_calls",)
+
+    def __init__(self, n_actions: int = 0, low: float = -1.0, high: float = 1.0, act_dim: int = 0):
+        self.n_actions, self.low, self.high, self.act_dim = int(n_actions), low, high, int(act_dim)
+        self.n_calls = 0
+
+    def portable_args(self) -> dict:
+        return {"n_actions": self.n_actions, "low": self.low, "high": self.high,
+                "act_dim": self.act_dim}
+
+    def action(self, obs):
+        digest = np.asarray(obs, dtype=np.float64).ravel()
+        u = (np.abs(np.sin(digest @ np.arange(1, digest.size + 1) * 1000.0)))
+        if self.n_actions:
+            return int(u * 997) % self.n_actions
+        return np.full(self.act_dim, self.low + (self.high - self.low) * u, dtype=np.float32)
+
+    def act(self, obs):
+        self.n_calls += 1
+        return self.action(obs)
+
+
+_BATCH_FIELDS = ("obs", "actions", "rewards", "terminated", "truncated", "next_obs", "timesteps",
+                 "episode_returns")
+
+
+def run_collect_batch(collect_batch: Callable, env_id: str, env_kwargs: dict, policy: HashPolicy,
+                      n_steps: int, seed: int) -> int:
+    """Call ``collect_batch`` on a recording env, then replay the env step by step."""
+    import gymnasium as gym
+
+    env = RecordSeeds(env_id, env_kwargs)
+    shown = ", ".join(f"{k}={v}" for k, v in env_kwargs.items())
+    describe = (f"collect_batch(gym.make({env_id!r}{', ' + shown if shown else ''}), policy, "
+                f"n_steps={n_steps}, seed={seed})")
+    batch = call(collect_batch, env, policy, n_steps, seed, describe=describe)
+    env.close()
+    missing = [f for f in _BATCH_FIELDS if not hasattr(batch, f)]
+    if missing:
+        fail(f"{describe} returned a {type(batch).__name__} without {missing}; return a Batch")
+    obs_shape = gym.make(env_id, **env_kwargs).observation_space.shape
+    fields = {}
+    for name in _BATCH_FIELDS:
+        value = getattr(batch, name)
+        if _is_torch(value):
+            value = value.detach().numpy()
+        fields[name] = np.asarray(value)
+    for name, shape in (("obs", (n_steps, *obs_shape)), ("next_obs", (n_steps, *obs_shape)),
+                        ("rewards", (n_steps,)), ("terminated", (n_steps,)),
+                        ("truncated", (n_steps,)), ("timesteps", (n_steps,))):
+        if fields[name].shape != shape:
+            fail(f"{describe}: batch.{name} has shape {fields[name].shape}; expected {shape}")
+    if len(fields["actions"]) != n_steps:
+        fail(f"{describe}: batch.actions has {len(fields['actions'])} entries for {n_steps} steps")
+    if policy.n_calls != n_steps:
+        fail(f"{describe} called policy.act {policy.n_calls} times for {n_steps} steps; call it "
+             "once per step, on the observation the step starts from")
+    seeds = env.reset_seeds
+    if not seeds or seeds[0] != seed:
+        fail(f"{describe}: the first reset had seed {seeds[0] if seeds else 'none'}; start with "
+             f"env.reset(seed={seed})")
+    if any(s is not None for s in seeds[1:]):
+        fail(f"{describe} reset with seeds {seeds}: seed only the first reset; reseeding every "
+             "episode with the same seed replays the same episode over and over")
+
+    replay = gym.make(env_id, **env_kwargs)
+    try:
+        obs, _ = replay.reset(seed=seed)
+        t, episode_return, returns = 0, 0.0, []
+        for i in range(n_steps):
+            where = f"{describe}, step {i}"
+            if not np.allclose(fields["obs"][i], obs, atol=1e-6):
+                after = i > 0 and (fields["terminated"][i - 1] or fields["truncated"][i - 1])
+                fail(f"{where}: batch.obs[{i}] is not the observation the env was in"
+                     + (": after an episode ends, the next step starts from the observation "
+                        "env.reset() returns" if after else ""))
+            action = policy.action(obs)
+            if not np.allclose(np.asarray(fields["actions"][i], dtype=np.float64),
+                               np.asarray(action, dtype=np.float64)):
+                fail(f"{where}: batch.actions[{i}] is {fields['actions'][i]}, but policy.act(obs) "
+                     f"returned {action}")
+            next_obs, reward, terminated, truncated, _ = replay.step(action)
+            episode_return += float(reward)
+            cut = i == n_steps - 1 and not (terminated or truncated)
+            if not math.isclose(float(fields["rewards"][i]), float(reward), abs_tol=1e-9):
+                fail(f"{where}: batch.rewards[{i}] is {fields['rewards'][i]}, the env gave {reward}")
+            if bool(fields["terminated"][i]) != bool(terminated):
+                fail(f"{where}: batch.terminated[{i}] is {bool(fields['terminated'][i])}, but the "
+                     f"env returned terminated={terminated} (truncated={truncated}): keep the two "
+                     "flags apart, as step returns them")
+            if bool(fields["truncated"][i]) != bool(truncated or cut):
+                if cut:
+                    fail(f"{where}: the batch ends here in the middle of an episode, so "
+                         f"batch.truncated[{i}] must be True: the last step of a batch must end "
+                         "an episode")
+                fail(f"{where}: batch.truncated[{i}] is {bool(fields['truncated'][i])}, but the "
+                     f"env returned truncated={truncated} (terminated={terminated}): keep the "
+                     "two flags apart, as step returns them")
+            if not np.allclose(fields["next_obs"][i], next_obs, atol=1e-6):
+                ended = terminated or truncated
+                fail(f"{where}: batch.next_obs[{i}] is not the observation env.step returned"
+                     + (": at the end of an episode record the final observation, before "
+                        "env.reset() replaces it" if ended else ""))
+            if int(fields["timesteps"][i]) != t:
+                fail(f"{where}: batch.timesteps[{i}] is {int(fields['timesteps'][i])}, expected "
+                     f"{t}: it counts the steps of the current episode and restarts at 0 with "
+                     "each new one")
+            if terminated or truncated:
+                returns.append(episode_return)
+                obs, _ = replay.reset()
+                t, episode_return = 0, 0.0
+            else:
+                obs, t = next_obs, t + 1
+    finally:
+        replay.close()
+    got_returns = np.asarray(fields["episode_returns"], dtype=np.float64).ravel()
+    if got_returns.shape != (len(returns),) or not np.allclose(got_returns, returns):
+        fail(f"{describe}: batch.episode_returns is {np.round(got_returns, 3).tolist()}; expected "
+             f"the undiscounted return of each episode that ended, {np.round(returns, 3).tolist()}"
+             " (an episode cut off by the end of the batch is left out)")
+    return len(returns)
+
+
+@register("lab03.collect_batch")
+def check_collect_batch(collect_batch: Callable, *, seed: int = 0) -> int:
+    """collect_batch(env, policy, n_steps, seed) -> Batch."""
+    # A short time limit gives both truncations and terminations; 97 steps cut an episode.
+    run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 20},
+                      HashPolicy(n_actions=2), 97, 40 + seed)
+    # An episode that ends exactly at the last step is not cut.
+    run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 10},
+                      HashPolicy(n_actions=2), 1, 41 + seed)
+    return 2
+
+
+# ---------------------------------------------------------------------------------------------
+# (g) vpg
+# ---------------------------------------------------------------------------------------------
+
+
+def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, seed: int,
+            threshold: float, eval_episodes: int, eval_threshold: float, **kwargs) -> None:
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    shown = "".join(f", {k}={v}" for k, v in kwargs.items())
+    describe = (f"vpg(gym.make({env_id!r}), total_steps={total_steps}, "
+                f"steps_per_batch={steps_per_batch}, seed={seed}{shown}, progress=False)")
+    result = call(vpg, env, total_steps, steps_per_batch=steps_per_batch, seed=seed,
+                  progress=False, describe=describe, **kwargs)
+    env.close()
+    history = getattr(result, "history", None)
+    if not isinstance(history, dict):
+        fail(f"{describe} returned {type(result).__name__}; return a VPGResult whose history is "
+             "a dict of lists")
+    for key in ("steps", "mean_return", "n_episodes"):
+        if key not in history:
+            fail(f"{describe}: history has no {key!r}; it should record steps, mean_return, "
+                 "n_episodes and value_loss per iteration")
+    steps = np.asarray(history["steps"], dtype=np.float64)
+    n_iterations = math.ceil(total_steps / steps_per_batch)
+    want_steps = steps_per_batch * np.arange(1, n_iterations + 1)
+    if steps.shape != want_steps.shape or not np.allclose(steps, want_steps):
+        fail(f"{describe}: history['steps'] is {steps[:6].astype(int).tolist()}...; it should "
+             f"count environment steps so far, {want_steps[:6].tolist()}..., one entry per "
+             f"batch of {steps_per_batch} steps until total_steps is reached")
+    returns = np.asarray(history["mean_return"], dtype=np.float64)
+    if returns.shape != steps.shape:
+        fail(f"{describe}: history['mean_return'] has {returns.shape[0]} entries, history['steps'] "
+             f"{steps.shape[0]}")
+    final = float(np.nanmean(returns[-2:]))
+    if not final >= threshold:
+        fail(f"{describe}: the mean return of the last two batches is {final:.1f} (first batch: "
+             f"{returns[0]:.1f}); a working VPG reaches {threshold:g} by then. Check the sign of "
+             "the update (pg_loss is minimized), that the policy's optimizer steps once per "
+             "batch, and the advantages")
+    # The returned policy itself must be as good as the history says.
+    policy = getattr(result, "policy", None)
+    if policy is None:
+        fail(f"{describe}: the result has no policy")
+    eval_env = gym.make(env_id)
+    total = 0.0
+    try:
+        for episode in range(eval_episodes):
+            obs, _ = eval_env.reset(seed=10_000 + seed * 100 + episode)
+            done = False
+            while not done:
+                action = call(policy.act, obs, describe="result.policy.act(obs)")
+                obs, reward, terminated, truncated, _ = eval_env.step(action)
+                total += float(reward)
+                done = terminated or truncated
+    finally:
+        eval_env.close()
+    mean = total / eval_episodes
+    if not mean >= eval_threshold:
+        fail(f"{describe}: the returned policy scores {mean:.1f} on {eval_episodes} fresh "
+             f"episodes, though history says {final:.1f}; return the policy that was trained")
+
+
+@register("lab03.vpg")
+def check_vpg(vpg: Callable, *, seed: int = 0) -> int:
+    """vpg(env, total_steps, steps_per_batch=..., seed=..., progress=False) -> VPGResult."""
+    # 20 reference seeds end between 116 and 275 (a random policy scores about 22).
+    run_vpg(vpg, "CartPole-v1", 20_000, 2000, seed, threshold=60.0, eval_episodes=3,
+            eval_threshold=35.0)
+    return 1

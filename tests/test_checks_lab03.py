@@ -1,0 +1,168 @@
+"""Lab 03's checks: the reference passes for many seeds, directly and through the grader's
+bridge, and every known mistake fails by name in both modes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rlcourse.checks import names, run_check
+from rlcourse.mdp import (
+    TabularMDP,
+    exact_policy_gradient,
+    policy_values,
+    sample_episodes,
+    softmax_policy,
+    state_visitation,
+    tiny_mdp,
+)
+from rlcourse.reference import lab03_policy_gradients as reference
+from tests.conftest import mutant_first_failure, student_functions
+from tests.mutants.lab03 import MUTANTS
+
+LAB = "lab03_policy_gradients"
+
+ARG_NAMES = {
+    "lab03.trajectory_score": ("trajectory_score",),
+    "lab03.tabular_pg_estimate": ("tabular_pg_estimate",),
+    "lab03.total_return": ("total_return",),
+    "lab03.reward_to_go": ("reward_to_go",),
+    "lab03.pg_loss": ("pg_loss",),
+    "lab03.time_baseline": ("time_baseline",),
+    "lab03.state_baseline": ("state_baseline",),
+    "lab03.td_residuals": ("td_residuals",),
+    "lab03.kstep_advantages": ("kstep_advantages",),
+    "lab03.gae": ("gae",),
+    "lab03.collect_batch": ("collect_batch",),
+    "lab03.vpg": ("vpg",),
+}
+SEEDS = range(20)
+# The VPG check trains for 20k steps (a few seconds): 20 seeds of it are in its own test.
+FAST_CHECKS = sorted(n for n in ARG_NAMES if n != "lab03.vpg")
+
+
+def test_every_registered_check_is_exercised_here():
+    assert names("lab03") == sorted(ARG_NAMES)
+    assert names("lab03", hidden=True) == sorted(ARG_NAMES)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", FAST_CHECKS)
+def test_reference_passes_for_20_seeds(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in SEEDS:
+        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "direct"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+        assert verdict.n_cases > 0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("seed", SEEDS)
+def test_reference_vpg_passes_for_20_seeds(seed, hidden):
+    verdict = run_check("lab03.vpg", reference.vpg, seed=seed, hidden=hidden)
+    assert verdict.passed, f"seed {seed}: {verdict.message}"
+
+
+@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
+@pytest.mark.parametrize("name", sorted(ARG_NAMES))
+def test_reference_passes_through_the_grader_bridge(name, hidden):
+    namespace = dict(vars(reference))
+    for seed in (0, 1) if name != "lab03.vpg" else (0,):
+        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
+                            seed=seed, hidden=hidden)
+        assert verdict.passed, f"seed {seed}: {verdict.message}"
+
+
+def test_catalogue_has_at_least_three_mistakes_per_exercise():
+    per_test_cell: dict[str, int] = {}
+    for mutant in MUTANTS:
+        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
+    assert set(per_test_cell) == {"check_score", "check_returns", "check_pg_loss",
+                                  "check_baselines", "check_advantages", "check_collect_batch",
+                                  "check_vpg"}
+    assert min(per_test_cell.values()) >= 3, per_test_cell
+
+
+@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
+                                            (0, "bridge")])
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
+    verdict = mutant_first_failure(LAB, mutant, seed, mode)
+    assert verdict is not None, f"no check caught: {mutant.name}"
+    assert mutant.message in verdict.message, verdict.message
+
+
+def test_an_unfinished_exercise_is_told_to_replace_the_stub():
+    def gae(rewards, values, next_values, terminated, truncated, gamma, lam):
+        raise NotImplementedError()
+
+    verdict = run_check("lab03.gae", gae)
+    assert not verdict.passed
+    assert "Replace `raise NotImplementedError()` with your code" in verdict.message
+
+
+def test_a_loss_returned_as_a_float_is_told_to_return_a_tensor():
+    def pg_loss(logp, advantages, n_episodes):
+        return float(-(logp * advantages).sum() / n_episodes)
+
+    verdict = run_check("lab03.pg_loss", pg_loss)
+    assert not verdict.passed and "return a 0-d torch tensor" in verdict.message
+
+
+# The library's exact policy gradient, which the checks rely on, against independent oracles.
+
+
+def finite_difference_eta(mdp: TabularMDP, logits: np.ndarray, eps: float = 1e-6) -> np.ndarray:
+    grad = np.zeros_like(logits)
+    for index in np.ndindex(logits.shape):
+        up, down = logits.copy(), logits.copy()
+        up[index] += eps
+        down[index] -= eps
+        grad[index] = (exact_policy_gradient(mdp, up)[0]
+                       - exact_policy_gradient(mdp, down)[0]) / (2 * eps)
+    return grad
+
+
+@pytest.mark.parametrize("mdp", [tiny_mdp(), tiny_mdp(0.9),
+                                 TabularMDP.random(6, 3, gamma=0.95, seed=4, n_terminal=1),
+                                 TabularMDP.random(5, 2, gamma=1.0, seed=2, n_terminal=2)],
+                         ids=["tiny", "tiny-0.9", "random-0.95", "random-episodic"])
+def test_exact_policy_gradient_matches_finite_differences_of_eta(mdp):
+    logits = np.random.default_rng(0).normal(size=(mdp.n_states, mdp.n_actions))
+    _, grad = exact_policy_gradient(mdp, logits)
+    np.testing.assert_allclose(grad, finite_difference_eta(mdp, logits), atol=1e-6)
+
+
+def test_eta_and_visitation_match_monte_carlo_on_the_tiny_mdp():
+    mdp = tiny_mdp()
+    logits = np.array([[0.3, -0.2], [0.1, 0.4], [-0.5, 0.2], [0.0, 0.0]])
+    eta, _ = exact_policy_gradient(mdp, logits)
+    batch = sample_episodes(mdp, logits, 40_000, np.random.default_rng(0))
+    se = batch.episode_returns.std() / np.sqrt(40_000)
+    assert abs(batch.episode_returns.mean() - eta) < 5 * se
+    visits = np.bincount(batch.obs, minlength=4) / 40_000
+    np.testing.assert_allclose(visits, state_visitation(mdp, logits), atol=0.05)
+    v, q = policy_values(mdp, logits)
+    np.testing.assert_allclose(v, (softmax_policy(logits) * q).sum(axis=1), atol=1e-12)
+
+
+def test_a_policy_that_never_terminates_is_refused_with_gamma_one():
+    P = np.zeros((2, 1, 2))
+    P[0, 0, 0] = 1.0
+    P[1, 0, 1] = 1.0
+    mdp = TabularMDP(P, np.ones_like(P), 1.0, np.array([False, True]), np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match="never reach a terminal state"):
+        exact_policy_gradient(mdp, np.zeros((2, 1)))
+
+
+def test_sampled_batches_end_every_episode_and_restart_timesteps():
+    batch = sample_episodes(tiny_mdp(), np.zeros((4, 2)), 50, np.random.default_rng(3),
+                            max_steps=4)
+    assert batch.n_episodes == 50 and batch.ends[-1]
+    starts = np.r_[0, np.flatnonzero(batch.ends[:-1]) + 1]
+    assert (batch.timesteps[starts] == 0).all()
+    assert (batch.truncated <= (batch.timesteps == 3)).all()
+    assert not (batch.terminated & batch.truncated).any()
