@@ -66,6 +66,50 @@ def mutant_namespace(lab: str, mutant) -> dict:
     return namespace
 
 
+
+def pytest_configure(config):
+    """One torch thread per test process.
+
+    The networks here are small, and on a 2-core machine two xdist workers with two threads
+    each slow each other down several times over.
+    """
+    try:
+        import torch
+    except ImportError:  # pragma: no cover - torch is pinned
+        return
+    torch.set_num_threads(1)
+
+
+def shared_once(tmp_path_factory, key: str, build) -> dict:
+    """``build(folder)`` once per test run, even when xdist runs tests on several workers.
+
+    pytest-xdist's ``loadgroup`` does not always keep a group on one worker (seen with 3.8.0),
+    and an expensive fixture, such as grading a whole lab, would then run on each of them. The
+    first worker to take the lock builds the result into a folder shared by the run and saves
+    what ``build`` returns as JSON; the others wait for it and read it back.
+
+    Args:
+        tmp_path_factory: pytest's factory; its base folder tells where the run's files go.
+        key: a name for the result, unique in the run.
+        build: ``folder -> dict`` of JSON-able data.
+    """
+    import fcntl
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    folder = shared / f"shared-{key}"
+    done = shared / f"shared-{key}.json"
+    with open(shared / f"shared-{key}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            if folder.exists():
+                import shutil
+
+                shutil.rmtree(folder)
+            folder.mkdir(parents=True)
+            done.write_text(json.dumps(build(folder)))
+    return json.loads(done.read_text())
+
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO

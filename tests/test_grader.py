@@ -24,12 +24,14 @@ from tests.conftest import (
     load_notebook,
     mutants_of,
     mutate,
+    shared_once,
     solution_path,
 )
 
 LAB = "lab01_mdps"
 FULL = 10.0
-# Every test here shares one graded batch: keep them on one xdist worker.
+# Every test here shares one graded batch: keep them on one xdist worker when it can, and
+# grade it only once when it can't (see shared_once).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("grader")]
 
 WRONG_ROLLOUT = "def rollout(env, policy, max_steps, seed):\n    return None\n"
@@ -207,6 +209,14 @@ def build_cases(port: int) -> dict[str, tuple[dict | bytes, dict]]:
 
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
+    """The whole batch, graded once per test run even if two xdist workers need it."""
+    data = shared_once(tmp_path_factory, "grader-batch", grade_the_batch)
+    return {"cases": {name: (None, expect) for name, expect in data["expect"].items()},
+            "results": data["results"], "out": Path(data["out"]),
+            "connections": data["connections"], "folder": Path(data["folder"])}
+
+
+def grade_the_batch(root: Path) -> dict:
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen()
@@ -231,18 +241,21 @@ def batch(tmp_path_factory):
         cell = answer_cell(nb, mutant.cell)
         cell["source"] = mutate(cell_source(cell), mutant.edits)
         cases[f"mutant-{i:02d}"] = (nb, {"cells": {mutant.test_cell: 0.0}})
-    folder = tmp_path_factory.mktemp("submissions")
+    folder = root / "submissions"
+    folder.mkdir()
     for name, (content, _) in cases.items():
         data = content if isinstance(content, bytes) else json.dumps(content).encode()
         (folder / f"{name}.ipynb").write_bytes(data)
-    out = tmp_path_factory.mktemp("grading")
+    out = root / "grading"
+    out.mkdir()
     limits = Limits(cell_seconds=30, memory_bytes=3 * 1024**3, processes=64)
     results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=lambda *_: None)
     stop.set()
     thread.join(timeout=5)
     listener.close()
-    return {"cases": cases, "results": {r["student"]: r for r in results}, "out": out,
-            "connections": connections, "folder": folder}
+    return {"expect": {name: expect for name, (_, expect) in cases.items()},
+            "results": {r["student"]: r for r in results}, "out": str(out),
+            "connections": [str(c[1]) for c in connections], "folder": str(folder)}
 
 
 def test_the_sandbox_is_bubblewrap():

@@ -7,6 +7,7 @@ import json
 import os
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 
@@ -19,6 +20,7 @@ from tests.conftest import (
     load_notebook,
     mutants_of,
     mutate,
+    shared_once,
     solution_path,
     total_points,
 )
@@ -33,21 +35,63 @@ def nbgrader(*args, env, timeout=3000):
     return result
 
 
-def mutant_notebook(lab: str, mutant) -> dict:
+def mutant_notebook(lab: str, *mutants) -> dict:
+    """The solution notebook with each mutant's edits applied to its answer cell."""
     nb = load_notebook(solution_path(lab))
-    for cell in nb["cells"]:
-        if cell.get("metadata", {}).get("nbgrader", {}).get("grade_id") == mutant.cell:
-            cell["source"] = mutate(cell_source(cell), mutant.edits)
-            return nb
-    raise AssertionError(f"no cell {mutant.cell}")
+    cells = {cell.get("metadata", {}).get("nbgrader", {}).get("grade_id"): cell
+             for cell in nb["cells"]}
+    for mutant in mutants:
+        assert mutant.cell in cells, f"no cell {mutant.cell}"
+        cell = cells[mutant.cell]
+        cell["source"] = mutate(cell_source(cell), mutant.edits)
+    return nb
+
+
+def mutant_rounds(lab: str) -> list[list[int]]:
+    """Which mutants share a graded notebook: ``[[index, ...], ...]``.
+
+    A lab whose catalogue declares ``DEPENDS`` (graded cell -> the answer cells its checks
+    run) has its mutants packed into as few notebooks as possible, with two rules: no two
+    mutants of one graded cell share a notebook, and no mutant shares one with a mutant of a
+    cell its checks depend on. Each mutant's own cell then loses its points only through its
+    own mistake. Other labs grade one notebook per mutant.
+    """
+    import importlib
+
+    catalogue = importlib.import_module(f"tests.mutants.{lab.split('_')[0]}")
+    mutants = catalogue.MUTANTS
+    depends = getattr(catalogue, "DEPENDS", None)
+    if depends is None:
+        return [[i] for i in range(len(mutants))]
+    own = {}
+    for m in mutants:
+        own.setdefault(m.test_cell, set()).add(m.cell)
+    needs = {cell: own[cell] | set(depends.get(cell, ())) for cell in own}
+    rounds: list[list[int]] = []
+    for i, mutant in enumerate(mutants):
+        for members in rounds:
+            others = [mutants[j] for j in members]
+            if all(o.test_cell != mutant.test_cell and o.cell not in needs[mutant.test_cell]
+                   and mutant.cell not in needs[o.test_cell] for o in others):
+                members.append(i)
+                break
+        else:
+            rounds.append([i])
+    return rounds
 
 
 _GRADED: dict[str, dict] = {}
 
 
-# One xdist worker per lab: each lab is graded once, on the worker that runs its tests.
-@pytest.fixture(params=[pytest.param(lab, marks=pytest.mark.xdist_group(f"nbgrader-{lab}"))
-                        for lab in LABS])
+# One xdist worker per lab: each lab is graded once, on the worker that runs its tests. The
+# group mark must sit on each test's parameters: pytest-xdist ignores marks on a fixture's
+# params, and then both workers grade every lab.
+PER_LAB = pytest.mark.parametrize(
+    "graded", [pytest.param(lab, marks=pytest.mark.xdist_group(f"nbgrader-{lab}"))
+               for lab in LABS], indirect=True)
+
+
+@pytest.fixture
 def graded(request, tmp_path_factory):
     """A copy of the course, with one lab's submissions graded by `nbgrader autograde`.
 
@@ -55,7 +99,12 @@ def graded(request, tmp_path_factory):
     """
     lab = request.param
     if lab not in _GRADED:
-        _GRADED[lab] = grade_lab(lab, tmp_path_factory.mktemp(f"course-{lab}"))
+        data = shared_once(tmp_path_factory, f"nbgrader-{lab}", lambda root: grade_lab(lab, root))
+        data["root"] = Path(data["root"])
+        data["where"] = {int(i): name for i, name in data["where"].items()}
+        data["scores"] = {student: {cell: tuple(v) for cell, v in cells.items()}
+                          for student, cells in data["scores"].items()}
+        _GRADED[lab] = data
     return _GRADED[lab]
 
 
@@ -64,8 +113,12 @@ def grade_lab(lab: str, root) -> dict:
     shutil.copytree(REPO / "solutions", root / "solutions")
     submissions = {"reference": load_notebook(solution_path(LAB)),
                    "blank": load_notebook(lab_path(LAB))}
-    for i, mutant in enumerate(mutants_of(lab)):
-        submissions[f"mutant-{i:02d}"] = mutant_notebook(lab, mutant)
+    mutants = mutants_of(lab)
+    rounds = mutant_rounds(lab)
+    where = {}
+    for k, members in enumerate(rounds):
+        submissions[f"mutants-{k:02d}"] = mutant_notebook(lab, *(mutants[i] for i in members))
+        where.update({i: f"mutants-{k:02d}" for i in members})
     for student, nb in submissions.items():
         folder = root / "submitted" / student / LAB
         folder.mkdir(parents=True)
@@ -85,9 +138,10 @@ def grade_lab(lab: str, root) -> dict:
         for student in submissions:
             notebook = gradebook.find_submission_notebook(LAB, LAB, student)
             scores[student] = {g.name: (g.score, g.max_score) for g in notebook.grades}
-    return {"lab": lab, "root": root, "scores": scores}
+    return {"lab": lab, "root": str(root), "scores": scores, "where": where, "rounds": rounds}
 
 
+@PER_LAB
 def test_the_solution_scores_full_marks(graded):
     scores = graded["scores"]["reference"]
     assert scores, "no graded cells"
@@ -96,15 +150,17 @@ def test_the_solution_scores_full_marks(graded):
     assert sum(s for s, _ in scores.values()) == total_points(graded["lab"])
 
 
+@PER_LAB
 def test_the_released_lab_fails_every_graded_test(graded):
     for cell, (score, max_score) in graded["scores"]["blank"].items():
         assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
 
 
+@PER_LAB
 def test_each_mutant_loses_the_points_of_its_exercise(graded):
     lost = []
     for index, mutant in enumerate(mutants_of(graded["lab"])):
-        scores = graded["scores"][f"mutant-{index:02d}"]
+        scores = graded["scores"][graded["where"][index]]
         score, max_score = scores[mutant.test_cell]
         if not score == 0 < max_score:
             lost.append(f"{mutant.name}: {mutant.test_cell} scored {score}/{max_score}")
@@ -112,7 +168,26 @@ def test_each_mutant_loses_the_points_of_its_exercise(graded):
     assert len(mutants_of(graded["lab"])) >= 3
 
 
+def test_mutants_that_share_a_notebook_never_touch_each_others_exercise():
+    import importlib
 
+    for lab in LABS:
+        mutants = mutants_of(lab)
+        rounds = mutant_rounds(lab)
+        assert sorted(i for members in rounds for i in members) == list(range(len(mutants)))
+        depends = getattr(importlib.import_module(f"tests.mutants.{lab.split('_')[0]}"),
+                          "DEPENDS", {})
+        for members in rounds:
+            cells = [mutants[i].test_cell for i in members]
+            assert len(set(cells)) == len(cells), (lab, cells)
+            for i in members:
+                for j in members:
+                    if i != j:
+                        assert mutants[j].cell not in depends.get(mutants[i].test_cell, ()), \
+                            (lab, mutants[i].name, mutants[j].name)
+
+
+@PER_LAB
 def test_the_export_csv_holds_every_student(graded):
     import csv
 
@@ -121,9 +196,10 @@ def test_the_export_csv_holds_every_student(graded):
     full = total_points(graded["lab"])
     assert float(rows["reference"]["score"]) == float(rows["reference"]["max_score"]) == full
     assert float(rows["blank"]["score"]) == 0
-    assert len(rows) == 2 + len(mutants_of(graded["lab"]))
+    assert len(rows) == 2 + len(graded["rounds"])
 
 
+@PER_LAB
 def test_autograded_notebooks_keep_the_nbgrader_metadata(graded):
     lab = graded["lab"]
     path = graded["root"] / "autograded" / "reference" / lab / f"{lab}.ipynb"

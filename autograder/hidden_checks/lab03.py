@@ -14,6 +14,7 @@ import numpy as np
 from rlcourse.checks import register
 from rlcourse.checks.lab03 import (
     HashPolicy,
+    advantage_mistakes,
     boundary_batch,
     check_pg_loss,
     deltas_definition,
@@ -32,7 +33,6 @@ from rlcourse.checks.lab03 import (
     run_vpg,
     unbiased_with_baseline,
     value_batch,
-    advantage_mistakes,
 )
 from rlcourse.mdp import TabularMDP, sample_episodes
 

@@ -179,3 +179,9 @@ MUTANTS = [
            (('for key, item in (("steps", steps),', 'for key, item in (("steps", iteration),'),),
            VPG, "it should count environment steps", "check_vpg"),
 ]
+
+# Graded cell -> answer cells of other exercises its checks run. tests/test_grading.py packs
+# mutants of independent exercises into one graded notebook; these never share one.
+DEPENDS = {
+    "check_vpg": ("collect_batch", "td_residuals", "gae", "pg_loss"),
+}

@@ -77,14 +77,16 @@ def boundary_batch(rng: np.random.Generator, lengths=(3, 4, 1, 3), kinds="tTtc",
     truncated = np.zeros(steps, dtype=bool)
     timesteps = np.concatenate([np.arange(n) for n in lengths])
     ends = np.cumsum(lengths) - 1
-    for end, kind in zip(ends, kinds):
+    for end, kind in zip(ends, kinds, strict=True):
         (terminated if kind == "t" else truncated)[end] = True
-    returns = [rewards[e - n + 1:e + 1].sum() for e, n, k in zip(ends, lengths, kinds) if k != "c"]
+    returns = [rewards[e - n + 1:e + 1].sum()
+               for e, n, k in zip(ends, lengths, kinds, strict=True) if k != "c"]
     shape = (steps,) if obs_dim == 0 else (steps, obs_dim)
     obs = rng.integers(0, 4, size=shape) if obs_dim == 0 else rng.normal(size=shape)
     return Batch(obs=obs, actions=rng.integers(0, 2, size=steps), rewards=rewards,
                  terminated=terminated, truncated=truncated,
-                 next_obs=rng.integers(0, 4, size=shape) if obs_dim == 0 else rng.normal(size=shape),
+                 next_obs=(rng.integers(0, 4, size=shape) if obs_dim == 0
+                           else rng.normal(size=shape)),
                  timesteps=timesteps, episode_returns=np.array(returns, dtype=np.float64))
 
 
@@ -92,7 +94,7 @@ def episode_ranges(ends: np.ndarray) -> list[tuple[int, int]]:
     """``[(first, last), ...]`` step indices of each episode."""
     last = np.flatnonzero(ends)
     first = np.r_[0, last[:-1] + 1]
-    return [(int(a), int(b)) for a, b in zip(first, last)]
+    return [(int(a), int(b)) for a, b in zip(first, last, strict=True)]
 
 
 def describe_boundaries(batch: Batch) -> str:
@@ -116,7 +118,7 @@ def log_p_trajectory(mdp: TabularMDP, logits: np.ndarray, states, actions, next_
     """``log mu(s_0) + sum_t log pi(a_t|s_t) + sum_t log P(s_{t+1}|s_t, a_t)``: everything."""
     pi = softmax_policy(logits)
     total = math.log(mdp.initial[states[0]])
-    for s, a, s_next in zip(states, actions, next_states):
+    for s, a, s_next in zip(states, actions, next_states, strict=True):
         total += math.log(pi[s, a]) + math.log(mdp.P[s, a, s_next])
     return total
 
@@ -166,7 +168,8 @@ def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np
         return
     hint = diagnose(got, score_mistakes(logits, states, actions), atol=1e-6, rtol=1e-5)
     fail(f"{describe} differs from finite differences of the whole log p(tau) = log mu(s_0) + "
-         f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), {first_mismatch(got, want, 1e-6, 1e-5)}. "
+         f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), "
+         f"{first_mismatch(got, want, 1e-6, 1e-5)}. "
          f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}")
 
 
@@ -431,7 +434,8 @@ def group_means(keys: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, extra: tuple,
                  key: np.ndarray, key_name: str) -> np.ndarray:
-    describe = f"{name}(batch of {len(batch)} steps, returns{''.join(', ' + str(e) for e in extra)})"
+    shown = "".join(", " + str(e) for e in extra)
+    describe = f"{name}(batch of {len(batch)} steps, returns{shown})"
     got = _array(call(fn, batch, returns.copy(), *extra, describe=describe), describe,
                  (len(batch),))
     # A baseline may depend on what it is fitted to, never on the action taken at the step.
@@ -467,7 +471,8 @@ def unbiased_with_baseline(fn: Callable, name: str, extra: tuple, seed: int) -> 
     n_episodes = 4000
     batch = sample_episodes(mdp, logits, n_episodes, rng)
     rtg = rtg_definition_fast(batch, 1.0)
-    describe = f"{name}(batch of {n_episodes} tiny-MDP episodes, reward-to-go{''.join(', ' + str(e) for e in extra)})"
+    shown = "".join(", " + str(e) for e in extra)
+    describe = f"{name}(batch of {n_episodes} tiny-MDP episodes, reward-to-go{shown})"
     b = _array(call(fn, batch, rtg.copy(), *extra, describe=describe), describe, (len(batch),))
     terms = per_episode_estimates(logits, batch, rtg - b)
     got = terms.mean(axis=0).reshape(logits.shape)
@@ -814,7 +819,8 @@ def run_collect_batch(collect_batch: Callable, env_id: str, env_kwargs: dict, po
             episode_return += float(reward)
             cut = i == n_steps - 1 and not (terminated or truncated)
             if not math.isclose(float(fields["rewards"][i]), float(reward), abs_tol=1e-9):
-                fail(f"{where}: batch.rewards[{i}] is {fields['rewards'][i]}, the env gave {reward}")
+                fail(f"{where}: batch.rewards[{i}] is {fields['rewards'][i]}, the env gave "
+                     f"{reward}")
             if bool(fields["terminated"][i]) != bool(terminated):
                 fail(f"{where}: batch.terminated[{i}] is {bool(fields['terminated'][i])}, but the "
                      f"env returned terminated={terminated} (truncated={truncated}): keep the two "
