@@ -166,3 +166,19 @@ def test_sampled_batches_end_every_episode_and_restart_timesteps():
     assert (batch.timesteps[starts] == 0).all()
     assert (batch.truncated <= (batch.timesteps == 3)).all()
     assert not (batch.terminated & batch.truncated).any()
+
+
+# The variance study of the notebook (exported with it): the talk's ordering holds.
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["random", "good"])
+def test_each_trick_lowers_the_gradient_variance_on_cartpole(policy):
+    # The notebook's fast-mode study (150 episodes, seed 3). Seeds 3-8 at 150 episodes and
+    # 3-10 at 400 were all in this order when it was written.
+    W = np.zeros((4, 2)) if policy == "random" else reference.GOOD_W
+    variances, batch = reference.cartpole_variances(W, 150, seed=3)
+    ratios = variances / variances[0]
+    assert (np.diff(ratios) < 0).all(), dict(zip(reference.ESTIMATORS, ratios.round(4), strict=True))
+    if policy == "good":
+        assert batch.episode_returns.mean() > 100

@@ -410,3 +410,96 @@ def vpg(env: gym.Env, total_steps: int, steps_per_batch: int = 4000, gamma: floa
             bar.update(len(batch))
             bar.set_postfix(mean_return=f"{mean_return:.1f}")
     return VPGResult(policy, value, history)
+
+
+GAMMA, LAM = 0.99, 0.95
+ESTIMATORS = ["R(τ)", "minus a constant", "reward-to-go", "minus b(t)", "discounted (γ=0.99)",
+              "minus V(s)", "GAE(0.99, 0.95)"]
+
+
+def estimator_weights(batch, values, next_values, gamma=GAMMA, lam=LAM):
+    """The seven weightings of the scores, each (T,), in the order of ESTIMATORS."""
+    args = (batch.rewards, batch.terminated, batch.truncated)
+    total = total_return(*args)
+    rtg = reward_to_go(*args)
+    discounted = reward_to_go(*args, gamma=gamma)
+    return [total,
+            total - total.mean(),
+            rtg - rtg.mean(),
+            rtg - time_baseline(batch, rtg),
+            discounted - time_baseline(batch, discounted),
+            discounted - values,
+            gae(batch.rewards, values, next_values, batch.terminated, batch.truncated, gamma, lam)]
+
+
+def episode_sums(per_step, batch):
+    """(N, ...) the sum of per-step rows over each episode of the batch."""
+    starts = np.flatnonzero(np.r_[True, batch.ends[:-1]])
+    return np.add.reduceat(per_step, starts, axis=0)
+
+
+class LinearSoftmaxPolicy:
+    """``pi(a | s) = softmax(s @ W)``, with its own seeded generator."""
+
+    def __init__(self, W, seed=0):
+        self.W = np.asarray(W, dtype=np.float64)
+        self.rng = np.random.default_rng(seed)
+
+    def probs(self, obs):
+        logits = np.asarray(obs) @ self.W
+        logits = logits - logits.max(axis=-1, keepdims=True)
+        return np.exp(logits) / np.exp(logits).sum(axis=-1, keepdims=True)
+
+    def act(self, obs):
+        return int(self.rng.choice(self.W.shape[1], p=self.probs(obs)))
+
+
+def collect_episodes(env, policy, n_episodes, seed):
+    """A batch from ``collect_batch`` holding at least ``n_episodes`` finished episodes."""
+    steps = 25 * n_episodes
+    while True:
+        batch = collect_batch(env, policy, steps, seed=seed)
+        if len(batch.episode_returns) >= n_episodes:
+            return batch
+        steps *= 2
+
+
+def fitted_value(batch, seed, n_iters=500, max_samples=10_000):
+    """V(s): a network regressed on the discounted returns of ``batch``.
+
+    A Monte-Carlo regression with ``fit_value``, on standardized targets and at most
+    ``max_samples`` steps drawn from the batch, so that it stays quick.
+    """
+    targets = reward_to_go(batch.rewards, batch.terminated, batch.truncated, gamma=GAMMA)
+    center, scale = targets.mean(), targets.std() + 1e-8
+    keep = np.random.default_rng(seed).permutation(len(batch))[:max_samples]
+    torch.manual_seed(seed)
+    value = mlp([4, 64, 64, 1])
+    optimizer = torch.optim.Adam(value.parameters(), lr=3e-3)
+    fit_value(value, optimizer, torch.as_tensor(batch.obs[keep], dtype=torch.float32),
+              torch.as_tensor((targets[keep] - center) / scale, dtype=torch.float32), n_iters)
+
+    def v(obs):
+        with torch.no_grad():
+            out = value(torch.as_tensor(obs, dtype=torch.float32)).squeeze(-1).double().numpy()
+        return center + scale * out
+    return v
+
+
+def cartpole_variances(W, n_episodes, seed):
+    """Variances of the seven estimators for the linear policy ``W``, and the batch used."""
+    env = gym.make("CartPole-v1")
+    policy = LinearSoftmaxPolicy(W, seed=seed)
+    value = fitted_value(collect_episodes(env, policy, n_episodes, seed + 1), seed)  # other episodes
+    batch = collect_episodes(env, policy, n_episodes, seed)
+    env.close()
+    scores = batch.obs[:, :, None] * (np.eye(2)[batch.actions] - policy.probs(batch.obs))[:, None, :]
+    variances = []
+    for weights in estimator_weights(batch, value(batch.obs), value(batch.next_obs)):
+        g = episode_sums(scores * weights[:, None, None], batch).reshape(batch.n_episodes, -1)
+        variances.append(g.var(0).sum())
+    return np.array(variances), batch
+
+
+GOOD_W = np.zeros((4, 2))
+GOOD_W[:, 1] = [0.0, 0.6, 6.0, 1.8]          # push right when the pole leans or turns right
