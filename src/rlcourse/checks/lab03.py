@@ -306,12 +306,19 @@ def run_returns(fn: Callable, name: str, batch: Batch, gamma: float | None, what
     shown = "" if gamma is None else f", gamma={gamma}"
     describe = f"{name}(rewards, terminated, truncated{shown}) on {what}"
     extra = () if gamma is None else (gamma,)
-    got = _array(call(fn, *args, *extra, describe=describe), describe, (len(batch),))
+    judge_per_step(fn, (*args, *extra), describe, batch, want, mistakes,
+                   f"; rewards={np.asarray(batch.rewards).tolist()}")
+
+
+def judge_per_step(fn: Callable, args: tuple, describe: str, batch: Batch, want: np.ndarray,
+                   mistakes: list, context: str = "") -> None:
+    """Call ``fn(*args)``; fail unless it returns ``want`` ``(T,)``, naming a known mistake."""
+    got = _array(call(fn, *args, describe=describe), describe, (len(batch),))
     if close(got, want):
         return
     hint = diagnose(got, mistakes)
-    fail(f"{describe} [{describe_boundaries(batch)}; rewards={np.asarray(batch.rewards).tolist()}] "
-         f"is wrong {first_mismatch(got, want)}. {hint or ''}")
+    fail(f"{describe} [{describe_boundaries(batch)}{context}] is wrong "
+         f"{first_mismatch(got, want)}. {hint or ''}")
 
 
 @register("lab03.reward_to_go")
@@ -606,13 +613,7 @@ def run_advantage(fn: Callable, name: str, batch: Batch, values, next_values, ex
         args = (rewards.copy(), values.copy(), next_values.copy(), terminated.copy(),
                 truncated.copy())
         signature = "rewards, values, next_values, terminated, truncated"
-    describe = f"{name}({signature}, {shown})"
-    got = _array(call(fn, *args, *extra, describe=describe), describe, (len(batch),))
-    if close(got, want):
-        return
-    hint = diagnose(got, mistakes)
-    fail(f"{describe} [{describe_boundaries(batch)}] is wrong {first_mismatch(got, want)}. "
-         f"{hint or ''}")
+    judge_per_step(fn, (*args, *extra), f"{name}({signature}, {shown})", batch, want, mistakes)
 
 
 @register("lab03.td_residuals")
