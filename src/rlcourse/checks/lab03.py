@@ -280,8 +280,8 @@ def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
     rewards = np.asarray(batch.rewards)
     T = len(rewards)
     no_reset = np.array([sum(gamma ** (u - t) * rewards[u] for u in range(t, T)) for t in range(T)])
-    term_only = rtg_definition(Batch(**{**batch.portable_args(), "truncated":
-                                        np.r_[np.zeros(T - 1, bool), True]}), gamma)
+    term_only = rtg_definition(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True]),
+                               gamma)
     forward = np.zeros(T)
     for first, last in episode_ranges(batch.ends):
         for t in range(first, last + 1):
@@ -555,13 +555,20 @@ def deltas_definition(batch, values, next_values, gamma) -> np.ndarray:
                      - values[t] for t in range(len(batch))])
 
 
-def gae_definition(batch, values, next_values, gamma, lam) -> np.ndarray:
-    """``sum_{l=0}^{end-t} (gamma lam)^l delta_{t+l}``, literally."""
+def gae_definition(batch, values, next_values, gamma, lam, *, decay: float | None = None,
+                   restart: bool = True) -> np.ndarray:
+    """``sum_{l=0}^{end-t} (gamma lam)^l delta_{t+l}``, literally.
+
+    ``decay`` replaces ``gamma * lam``, and ``restart=False`` lets the sums run across episode
+    ends: the answers of two known mistakes.
+    """
     deltas = deltas_definition(batch, values, next_values, gamma)
+    weight = gamma * lam if decay is None else decay
+    ranges = episode_ranges(batch.ends) if restart else [(0, len(batch) - 1)]
     out = np.zeros(len(batch))
-    for first, last in episode_ranges(batch.ends):
+    for first, last in ranges:
         for t in range(first, last + 1):
-            out[t] = sum((gamma * lam) ** (u - t) * deltas[u] for u in range(t, last + 1))
+            out[t] = sum(weight ** (u - t) * deltas[u] for u in range(t, last + 1))
     return out
 
 
@@ -658,10 +665,10 @@ def check_gae(gae: Callable, *, seed: int = 0) -> int:
             return gae_definition(b, v, nv, g, lam)
 
         mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
-            (_gae_across(batch, values, next_values, gamma, lam),
+            (gae_definition(batch, values, next_values, gamma, lam, restart=False),
              "It runs across episode boundaries: the next step after terminated or truncated "
              "belongs to another episode, so restart the backward pass there"),
-            (_gae_decay(batch, values, next_values, gamma, lam),
+            (gae_definition(batch, values, next_values, gamma, lam, decay=lam),
              "Each step decays by lambda instead of gamma * lambda: A_t = delta_t + gamma lam "
              "A_t+1"),
         ]
@@ -675,22 +682,6 @@ def check_gae(gae: Callable, *, seed: int = 0) -> int:
         if lam == 1.0 and not batch.truncated.any():
             assert close(want, rtg_definition(batch, gamma) - values)
     return cases
-
-
-def _gae_across(batch, values, next_values, gamma, lam) -> np.ndarray:
-    """GAE whose backward pass never restarts (the deltas themselves are right)."""
-    deltas = deltas_definition(batch, values, next_values, gamma)
-    return np.array([sum((gamma * lam) ** (u - t) * deltas[u] for u in range(t, len(deltas)))
-                     for t in range(len(deltas))])
-
-
-def _gae_decay(batch, values, next_values, gamma, lam) -> np.ndarray:
-    deltas = deltas_definition(batch, values, next_values, gamma)
-    out = np.zeros(len(batch))
-    for first, last in episode_ranges(batch.ends):
-        for t in range(first, last + 1):
-            out[t] = sum(lam ** (u - t) * deltas[u] for u in range(t, last + 1))
-    return out
 
 
 @register("lab03.kstep_advantages")
