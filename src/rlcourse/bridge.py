@@ -1,13 +1,21 @@
 """A data-only bridge between a trusted grader and the student's kernel.
 
 The grader runs the checks in its own process. When a check calls a student's function, the
-call crosses to the kernel as JSON: arrays as base64 bytes with dtype and shape, envs as
-gymnasium specs, seeded generators as their state, and the check's own helper objects as
-:class:`Portable` constructor arguments, rebuilt in the kernel from the library's own classes.
-The kernel runs the student's function and sends back only data of the same kinds. Nothing is
-ever unpickled, so nothing the kernel produces can run code in the grader, and whatever the
-kernel patches (numpy, asserts, IPython hooks) can only change the answers it sends, which
-the grader then checks itself.
+call crosses to the kernel as JSON, and the answer comes back as JSON. The two directions are
+not alike:
+
+* **grader to kernel** (:func:`decode_request`, run in the kernel): arrays, envs as gymnasium
+  specs, seeded generators as their state, the checks' helper objects as :class:`Portable`
+  constructor arguments, and handles to objects the kernel holds.
+* **kernel to grader** (:func:`decode`, run in the grader): plain data only. Numbers, strings,
+  lists, tuples and dicts; arrays and tensors of numeric dtypes; opaque handles to kernel
+  objects; and records of the library's own types, rebuilt from plain fields through the fixed
+  table :data:`rlcourse.portable.RETURNABLE`. Nothing the kernel sends is imported, called,
+  made or looked up as an attribute path: envs and functions never travel back.
+
+Nothing is ever unpickled. Whatever the kernel patches (numpy, asserts, IPython hooks, this
+module) can only change the answers it sends, which the grader then checks itself. The grader
+caps each reply in bytes before it decodes it (:data:`MAX_REPLY_BYTES`).
 
 The same codec serves a loopback (:class:`LoopbackBridge`), so tests can run every check
 through the exact encode/decode path without a kernel.
@@ -19,6 +27,7 @@ import base64
 import importlib
 import json
 import math
+import re
 import sys
 import traceback
 from collections.abc import Callable
@@ -26,7 +35,10 @@ from typing import Any
 
 import numpy as np
 
+from rlcourse.portable import RETURNABLE, Portable, Record, _grader_only, registered, wire_name
+
 __all__ = [
+    "MAX_REPLY_BYTES",
     "MIME",
     "BridgeError",
     "LoopbackBridge",
@@ -36,13 +48,24 @@ __all__ = [
     "RemoteObject",
     "StudentError",
     "decode",
+    "decode_request",
     "encode",
     "serve",
 ]
 
 MIME = "application/vnd.rlcourse.bridge+json"
+# The largest reply the grader reads, in bytes of JSON. The largest a correct solution sends
+# in any lab is under 1 MB; a bigger answer is refused with a message, never decoded.
+MAX_REPLY_BYTES = 8 * 1024**2
+# Strings from the kernel (error messages, record type names) are cut to this many characters.
+MAX_TEXT = 2000
 _NUMERIC_KINDS = set("biufc")
-_PORTABLE: dict[str, type] = {}
+_DTYPE = re.compile(r"[<>|=]?[biufc][0-9]{1,2}")
+_FIELD = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "MT19937", "Philox", "SFC64")
+_TORCH_DTYPES = ("float16", "bfloat16", "float32", "float64", "complex64", "complex128",
+                 "uint8", "int8", "int16", "int32", "int64", "bool")
+_MAX_DEPTH = 64
 
 
 class BridgeError(RuntimeError):
@@ -53,53 +76,11 @@ class StudentError(Exception):
     """The student's code raised; carries the type name, the message and where it happened."""
 
     def __init__(self, type_name: str, message: str, where: str = ""):
+        type_name, message, where = (str(x)[:MAX_TEXT] for x in (type_name, message, where))
         super().__init__(f"{type_name}: {message}")
         self.type_name = type_name
         self.message = message
         self.where = where
-
-
-class Portable:
-    """A check's helper object (a policy, an objective, a recording wrapper) that can be
-    rebuilt on the other side of the bridge from data.
-
-    A subclass stores its constructor arguments through :meth:`portable_args` and names in
-    ``sync`` the attributes that change while student code uses it (a call counter, the seeds
-    it saw); those travel back after each call. Only classes defined in the ``rlcourse``
-    package are portable, because the kernel must be able to import them.
-
-    Over the bridge each call rebuilds the object from its arguments and synced attributes, so
-    any other state starts afresh every call (in a notebook it persists): a check that needs
-    state across calls must name it in ``sync``, or use a fresh object per call. Two arguments
-    that are the same object arrive as two objects.
-    """
-
-    sync: tuple[str, ...] = ()
-
-    def __init_subclass__(cls, **kwargs):
-        super().__init_subclass__(**kwargs)
-        _PORTABLE[f"{cls.__module__}:{cls.__qualname__}"] = cls
-
-    def portable_args(self) -> dict[str, Any]:
-        """The keyword arguments that rebuild this object."""
-        raise NotImplementedError(f"{type(self).__name__} must define portable_args()")
-
-
-class Record:
-    """Plain data standing in for an object the student returned (a Trajectory, a CEMResult)."""
-
-    def __init__(self, type_name: str, fields: dict[str, Any]):
-        self.__dict__.update(fields)
-        self._type_name = type_name
-
-    def __repr__(self) -> str:
-        fields = ", ".join(k for k in self.__dict__ if k != "_type_name")
-        return f"<{self._type_name} with {fields}>"
-
-    def __len__(self) -> int:
-        if "rewards" in self.__dict__:
-            return int(np.shape(self.__dict__["rewards"])[0])
-        raise TypeError(f"{self._type_name} has no length")
 
 
 def _ndarray_to_data(array: np.ndarray) -> dict:
@@ -111,14 +92,24 @@ def _ndarray_to_data(array: np.ndarray) -> dict:
 
 
 def _ndarray_from_data(data: dict) -> np.ndarray:
-    dtype = np.dtype(data["dtype"])
+    dtype_name = data.get("dtype")
+    if not isinstance(dtype_name, str) or not _DTYPE.fullmatch(dtype_name):
+        raise BridgeError(f"refusing an array of dtype {str(dtype_name)[:40]!r}: only numeric "
+                          "arrays cross the bridge")
+    dtype = np.dtype(dtype_name)
     if dtype.kind not in _NUMERIC_KINDS:
         raise BridgeError(f"refusing an array of dtype {dtype}")
-    shape = tuple(int(n) for n in data["shape"])
-    raw = base64.b64decode(data["__ndarray__"], validate=True)
-    if len(raw) != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize:
+    shape = data.get("shape")
+    if not isinstance(shape, list) or len(shape) > 32 or \
+            not all(type(n) is int and 0 <= n for n in shape):
+        raise BridgeError("an array's shape must be a list of non-negative integers")
+    encoded = data["__ndarray__"]
+    if not isinstance(encoded, str):
+        raise BridgeError("an array's bytes must be base64 text")
+    raw = base64.b64decode(encoded, validate=True)
+    if len(raw) != math.prod(shape) * dtype.itemsize:
         raise BridgeError("an array's bytes do not match its shape")
-    return np.frombuffer(raw, dtype=dtype).reshape(shape).copy()
+    return np.frombuffer(raw, dtype=dtype).reshape(tuple(shape)).copy()
 
 
 def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = True) -> Any:
@@ -132,9 +123,9 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
     if obj is None or isinstance(obj, (bool, str)):
         return obj
     if isinstance(obj, int) and not isinstance(obj, bool):
-        return obj
+        return int(obj)
     if isinstance(obj, float):
-        return obj if math.isfinite(obj) else {"__float__": repr(obj)}
+        return float(obj) if math.isfinite(obj) else {"__float__": repr(float(obj))}
     if isinstance(obj, np.generic):
         return {"__npscalar__": _ndarray_to_data(np.asarray(obj))}
     if isinstance(obj, np.ndarray):
@@ -149,8 +140,7 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
     if isinstance(obj, RemoteObject):
         return {"__handle__": obj.handle}
     if isinstance(obj, Portable):
-        name = f"{type(obj).__module__}:{type(obj).__qualname__}"
-        return {"__portable__": name, "args": encode(obj.portable_args(), handles),
+        return {"__portable__": wire_name(type(obj)), "args": encode(obj.portable_args(), handles),
                 "sync": encode({k: getattr(obj, k) for k in obj.sync}, handles)}
     if isinstance(obj, np.random.Generator):
         return {"__generator__": encode(obj.bit_generator.state, handles)}
@@ -175,6 +165,10 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
             return {"__env__": obj.spec.to_json()}
     if callable(obj) and getattr(obj, "__module__", "").startswith("rlcourse.") and \
             "<" not in getattr(obj, "__qualname__", "<"):
+        if _grader_only(obj.__module__):
+            raise BridgeError(f"{obj.__module__}.{obj.__qualname__} cannot be sent to the "
+                              "student's kernel, which cannot import the checks while it is "
+                              "graded: define it in rlcourse.probes")
         return {"__function__": f"{obj.__module__}:{obj.__qualname__}"}
     # Kernel side: what can't travel as data (an object the student made, a torch module)
     # goes back by reference, and the grader calls its methods over the bridge.
@@ -188,87 +182,202 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
     raise BridgeError(f"a {type(obj).__name__} cannot cross the bridge")
 
 
-def _resolve(name: str, table: dict[str, type] | None = None):
-    module_name, _, qualname = name.partition(":")
-    if not module_name.startswith("rlcourse.") and module_name != "rlcourse":
-        raise BridgeError(f"refusing to import {name!r}: only rlcourse objects cross the bridge")
-    if table is not None and name in table:
-        return table[name]
-    module = importlib.import_module(module_name)
-    obj = module
-    for part in qualname.split("."):
-        obj = getattr(obj, part)
+# --------------------------------------------------------------------------------------------
+# Decoding what the kernel sends: plain data only
+# --------------------------------------------------------------------------------------------
+
+
+def _plain_dict(data: Any, what: str, bridge: Any, depth: int) -> dict:
+    value = _decode(data, bridge, depth)
+    if not isinstance(value, dict):
+        raise BridgeError(f"{what} must be a dict")
+    return value
+
+
+def _returnable(data: dict, bridge: Any, depth: int):
+    name = data["__portable__"]
+    short = next((k for k, v in RETURNABLE.items() if v == name), None)
+    if short is None:
+        raise BridgeError(f"the kernel may not send a {str(name)[:80]!r} object; of the "
+                          f"library's own types it may send: {', '.join(RETURNABLE)}")
+    module_name, _, qualname = RETURNABLE[short].partition(":")
+    cls = getattr(importlib.import_module(module_name), qualname)  # fixed by the table
+    args = _plain_dict(data.get("args"), f"the {short}'s fields", bridge, depth)
+    sync = _plain_dict(data.get("sync", {"__dict__": {}}), f"the {short}'s state", bridge, depth)
+    if not all(_FIELD.fullmatch(k) for k in (*args, *sync)):
+        raise BridgeError(f"a {short} sent with a field name that is not a plain identifier")
+    try:
+        obj = cls(**args)
+    except Exception as exc:  # wrong fields: the student's object is not a valid one
+        raise BridgeError(f"a {short} with fields {sorted(args)} could not be rebuilt: "
+                          f"{type(exc).__name__}: {str(exc)[:300]}") from None
+    for key, value in sync.items():
+        if key in cls.sync:
+            setattr(obj, key, value)
     return obj
 
 
-def decode(data: Any, handles: dict[int, Any] | None = None, bridge: Any = None) -> Any:
-    """The inverse of :func:`encode`.
-
-    Args:
-        data: JSON-able data.
-        handles: objects the kernel side handed out, by id (kernel side).
-        bridge: where a handle points, to make :class:`RemoteObject` proxies (grader side).
-    """
+def _decode(data: Any, bridge: Any, depth: int) -> Any:
+    if depth > _MAX_DEPTH:
+        raise BridgeError(f"bridge data nested deeper than {_MAX_DEPTH} levels")
+    depth += 1
     if data is None or isinstance(data, (bool, int, float, str)):
         return data
     if isinstance(data, list):
-        return [decode(x, handles, bridge) for x in data]
+        return [_decode(x, bridge, depth) for x in data]
     if not isinstance(data, dict):
         raise BridgeError(f"unexpected {type(data).__name__} in bridge data")
     if "__float__" in data:
+        if data["__float__"] not in ("nan", "inf", "-inf"):
+            raise BridgeError("a non-finite float must be 'nan', 'inf' or '-inf'")
         return float(data["__float__"])
     if "__ndarray__" in data:
         return _ndarray_from_data(data)
     if "__npscalar__" in data:
         return _ndarray_from_data(data["__npscalar__"])[()]
     if "__tuple__" in data:
-        return tuple(decode(x, handles, bridge) for x in data["__tuple__"])
+        if not isinstance(data["__tuple__"], list):
+            raise BridgeError("a tuple must be a list of items")
+        return tuple(_decode(x, bridge, depth) for x in data["__tuple__"])
     if "__dict__" in data:
-        return {str(k): decode(v, handles, bridge) for k, v in data["__dict__"].items()}
+        items = data["__dict__"]
+        if not isinstance(items, dict):
+            raise BridgeError("a dict must be a JSON object")
+        return {str(k): _decode(v, bridge, depth) for k, v in items.items()}
     if "__record__" in data:
-        return Record(str(data["__record__"]), decode(data["fields"], handles, bridge))
+        type_name = str(data["__record__"])[:80]
+        fields = _plain_dict(data.get("fields"), f"the {type_name}'s fields", bridge, depth)
+        bad = [k for k in fields if not _FIELD.fullmatch(k)]
+        if bad:
+            raise BridgeError(f"a {type_name} with field names that are not plain identifiers: "
+                              f"{', '.join(repr(k[:40]) for k in bad[:5])}")
+        return Record(type_name, fields)
     if "__tensor__" in data:
         import torch
 
         array = _ndarray_from_data(data["__tensor__"])
-        tensor = torch.from_numpy(array)
-        return tensor.requires_grad_(True) if data.get("requires_grad") else tensor
+        try:
+            tensor = torch.from_numpy(array)
+        except TypeError as exc:
+            raise BridgeError(f"a tensor of an unsupported dtype: {exc}") from None
+        return tensor.requires_grad_(True) if data.get("requires_grad") is True and \
+            tensor.is_floating_point() else tensor
     if "__torch_generator__" in data:
         import torch
 
+        state = _ndarray_from_data(data["__torch_generator__"])
+        if state.dtype != np.uint8 or state.ndim != 1:
+            raise BridgeError("a torch generator's state must be a 1-d uint8 array")
         generator = torch.Generator()
-        generator.set_state(torch.from_numpy(_ndarray_from_data(data["__torch_generator__"])))
+        try:
+            generator.set_state(torch.from_numpy(state))
+        except RuntimeError as exc:
+            raise BridgeError(f"not a torch generator's state: {str(exc)[:200]}") from None
         return generator
     if "__torch_dtype__" in data:
         import torch
 
-        return getattr(torch, data["__torch_dtype__"].removeprefix("torch."))
+        name = str(data["__torch_dtype__"]).removeprefix("torch.")
+        if name not in _TORCH_DTYPES:
+            raise BridgeError(f"not a torch dtype the bridge accepts: {name[:40]!r}")
+        return getattr(torch, name)  # one of the fixed names above
     if "__generator__" in data:
-        state = decode(data["__generator__"], handles, bridge)
-        bit_generator = getattr(np.random, state["bit_generator"])()
-        bit_generator.state = state
+        state = _decode(data["__generator__"], bridge, depth)
+        if not isinstance(state, dict) or state.get("bit_generator") not in _BIT_GENERATORS:
+            raise BridgeError("a generator's state must name one of numpy's bit generators: "
+                              + ", ".join(_BIT_GENERATORS))
+        bit_generator = getattr(np.random, state["bit_generator"])()  # a fixed name
+        try:
+            bit_generator.state = state
+        except (TypeError, ValueError, KeyError) as exc:
+            raise BridgeError(f"not a {state['bit_generator']} state: {str(exc)[:200]}") from None
         return np.random.Generator(bit_generator)
+    if "__portable__" in data:
+        return _returnable(data, bridge, depth)
+    if "__handle__" in data:
+        if type(data["__handle__"]) is not int:
+            raise BridgeError("a handle must be an integer")
+        return RemoteObject(bridge, data["__handle__"])
+    for tag in ("__env__", "__function__"):
+        if tag in data:
+            raise BridgeError(f"the kernel may not send {tag.strip('_')}s to the grader: "
+                              "only plain data travels that way")
+    raise BridgeError(f"unknown bridge data with keys {sorted(str(k)[:40] for k in data)[:8]}")
+
+
+def decode(data: Any, bridge: Any = None) -> Any:
+    """Decode what the kernel sent, in the grader: plain data only (see the module's docs).
+
+    Args:
+        data: JSON-able data.
+        bridge: where a handle points, to make :class:`RemoteObject` proxies.
+
+    Raises:
+        BridgeError: for anything but plain data, allow-listed records and handles.
+    """
+    try:
+        return _decode(data, bridge, 0)
+    except BridgeError:
+        raise
+    except (ValueError, TypeError, KeyError, RecursionError, OverflowError,
+            base64.binascii.Error) as exc:
+        raise BridgeError(f"malformed bridge data: {type(exc).__name__}: {str(exc)[:200]}") \
+            from None
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding what the grader sends, in the kernel: envs, helpers and handles too
+# --------------------------------------------------------------------------------------------
+
+
+def _resolve(name: str):
+    """A function or Portable class of the ``rlcourse`` package, by ``"module:qualname"``.
+
+    Only ever called in the student's kernel, on names the grader sent."""
+    module_name, _, qualname = name.partition(":")
+    if not module_name.startswith("rlcourse.") and module_name != "rlcourse":
+        raise BridgeError(f"refusing to import {name!r}: only rlcourse objects cross the bridge")
+    known = registered(name)
+    if known is not None:
+        return known
+    obj = importlib.import_module(module_name)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def decode_request(data: Any, handles: dict[int, Any]) -> Any:
+    """Decode what the grader sent, in the kernel: plain data, and also envs, the checks'
+    Portable helpers, library functions and handles to objects this kernel holds."""
+    if isinstance(data, list):
+        return [decode_request(x, handles) for x in data]
+    if not isinstance(data, dict):
+        return _decode(data, None, 0)
+    if "__tuple__" in data:
+        return tuple(decode_request(x, handles) for x in data["__tuple__"])
+    if "__dict__" in data:
+        return {str(k): decode_request(v, handles) for k, v in data["__dict__"].items()}
     if "__env__" in data:
         import gymnasium as gym
 
         return gym.make(gym.envs.registration.EnvSpec.from_json(data["__env__"]))
     if "__portable__" in data:
-        cls = _resolve(str(data["__portable__"]), _PORTABLE)
+        cls = _resolve(str(data["__portable__"]))
         if not (isinstance(cls, type) and issubclass(cls, Portable)):
             raise BridgeError(f"{data['__portable__']} is not a portable class")
-        obj = cls(**decode(data["args"], handles, bridge))
-        for key, value in decode(data["sync"], handles, bridge).items():
+        obj = cls(**decode_request(data["args"], handles))
+        for key, value in decode_request(data["sync"], handles).items():
             setattr(obj, key, value)
         return obj
     if "__function__" in data:
         return _resolve(str(data["__function__"]))
     if "__handle__" in data:
-        if handles is not None:
-            if data["__handle__"] not in handles:
-                raise BridgeError("a handle to an object that no longer exists")
-            return handles[data["__handle__"]]
-        return RemoteObject(bridge, int(data["__handle__"]))
-    raise BridgeError(f"unknown bridge data with keys {sorted(data)}")
+        if data["__handle__"] not in handles:
+            raise BridgeError("a handle to an object that no longer exists")
+        return handles[data["__handle__"]]
+    if "__record__" in data:
+        return Record(str(data["__record__"]), decode_request(data.get("fields"), handles))
+    return _decode(data, None, 0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,8 +412,8 @@ def handle_request(request: dict, namespace: dict) -> dict:
     """Run one request in ``namespace`` and return the response (no I/O)."""
     nonce = request.get("nonce")
     try:
-        args = decode(request.get("args", []), _KERNEL_HANDLES)
-        kwargs = decode(request.get("kwargs", {"__dict__": {}}), _KERNEL_HANDLES)
+        args = decode_request(request.get("args", []), _KERNEL_HANDLES)
+        kwargs = decode_request(request.get("kwargs", {"__dict__": {}}), _KERNEL_HANDLES)
         target = request["target"]
         if "handle" in target:
             owner = _KERNEL_HANDLES.get(int(target["handle"]))
@@ -335,7 +444,7 @@ def handle_request(request: dict, namespace: dict) -> dict:
         return {"nonce": nonce, "ok": True, "value": encoded, "sync": sync}
     except Exception as exc:  # the student's code (or the request) failed: report it as data
         return {"nonce": nonce, "ok": False, "error": {
-            "type": type(exc).__name__, "message": str(exc)[:2000], "where": _where(exc)}}
+            "type": type(exc).__name__, "message": str(exc)[:MAX_TEXT], "where": _where(exc)}}
 
 
 def _gradient(cls: Callable, params: tuple, request: dict) -> tuple:
@@ -343,8 +452,8 @@ def _gradient(cls: Callable, params: tuple, request: dict) -> tuple:
     import torch
 
     leaves = [torch.as_tensor(p).detach().clone().requires_grad_(True) for p in params]
-    method_args = decode(request.get("method_args", []), _KERNEL_HANDLES)
-    extra_args = decode(request.get("extra_args", []), _KERNEL_HANDLES)
+    method_args = decode_request(request.get("method_args", []), _KERNEL_HANDLES)
+    extra_args = decode_request(request.get("extra_args", []), _KERNEL_HANDLES)
     out = getattr(cls(*leaves, *extra_args), str(request["method"]))(*method_args)
     if not isinstance(out, torch.Tensor) or not out.requires_grad:
         return (None,) * len(leaves)
@@ -426,18 +535,20 @@ class BridgeBase:
         response = self.send(request)
         if not isinstance(response, dict) or "ok" not in response:
             raise BridgeError("the kernel sent no well-formed answer")
-        if not response["ok"]:
-            error = response.get("error") or {}
+        if response["ok"] is not True:
+            error = response.get("error")
+            error = error if isinstance(error, dict) else {}
             raise StudentError(str(error.get("type", "Error")), str(error.get("message", "")),
                                str(error.get("where", "")))
         portables: list = []
         _portables((tuple(args), dict(kwargs)), portables)
-        for obj, state in zip(portables, response.get("sync", []), strict=False):
+        states = response.get("sync", [])
+        for obj, state in zip(portables, states if isinstance(states, list) else [], strict=False):
             values = decode(state) if isinstance(state, dict) else {}
             for key, value in (values.items() if isinstance(values, dict) else ()):
                 if key in obj.sync:
                     setattr(obj, key, value)
-        return decode(response["value"], bridge=self)
+        return decode(response.get("value"), bridge=self)
 
     def function(self, name: str) -> RemoteCallable:
         return RemoteCallable(self, name=name)
@@ -454,4 +565,13 @@ class LoopbackBridge(BridgeBase):
 
     def send(self, request: dict) -> dict:
         wire = json.loads(json.dumps(request))
-        return json.loads(json.dumps(handle_request(wire, self.namespace)))
+        reply = json.dumps(handle_request(wire, self.namespace))
+        if len(reply) > MAX_REPLY_BYTES:
+            raise BridgeError(reply_too_large(len(reply)))
+        return json.loads(reply)
+
+
+def reply_too_large(n_bytes: int) -> str:
+    """The message for an answer over :data:`MAX_REPLY_BYTES`."""
+    return (f"the answer is {n_bytes / 2**20:.1f} MB, over the {MAX_REPLY_BYTES / 2**20:g} MB "
+            "the grader reads from one call; return only what the exercise asks for")

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rlcourse.bridge import Portable
+from rlcourse.portable import Portable
 
 __all__ = ["TabularMDP", "exact_policy_gradient", "policy_values", "sample_episodes",
            "softmax_policy", "state_visitation", "tiny_mdp"]

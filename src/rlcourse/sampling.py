@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rlcourse.bridge import Portable
+from rlcourse.portable import Portable
 
 __all__ = ["Batch", "Trajectory", "fast_mode", "seed_everything"]
 

@@ -28,6 +28,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from rlcourse.portable import CheckFailure, fail
+
 __all__ = [
     "CheckError",
     "CheckFailure",
@@ -63,10 +65,6 @@ class Verdict:
     hidden: bool = False
 
 
-class CheckFailure(Exception):
-    """Raised inside a check to fail it with a message meant for the student."""
-
-
 class CheckError(AssertionError):
     """Raised by :func:`check` in a notebook when a check fails.
 
@@ -76,11 +74,6 @@ class CheckError(AssertionError):
 
     def _render_traceback_(self) -> list[str]:
         return [f"\x1b[31mCheckError\x1b[0m: {self}"]
-
-
-def fail(message: str) -> None:
-    """Fail the running check with ``message``."""
-    raise CheckFailure(message)
 
 
 def register(name: str, *, hidden: bool = False) -> Callable[[Callable[..., int]], Callable[..., int]]:

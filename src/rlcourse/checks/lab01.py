@@ -12,114 +12,24 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 
-import gymnasium as gym
 import numpy as np
 
-from rlcourse.bridge import Portable
 from rlcourse.checks import call, fail, gradient, register
-
-# A hand-tuned linear controller that keeps CartPole's pole up for 500 steps from every start
-# we tried; used where a case needs an episode that is only ever cut off, never ended.
-BALANCE_WEIGHTS = np.array([0.0, 0.5, 1.0, 1.5])
-
-# A deterministic FrozenLake-4x4 policy, one action per state (0 left, 1 down, 2 right, 3 up).
-# On the slippery lake it reaches the goal in about 3 of 4 episodes.
-FROZEN_LAKE_POLICY = np.array([0, 3, 3, 3, 0, 0, 0, 0, 3, 1, 0, 0, 0, 2, 1, 0])
-
-
-def balancing_policy(obs: np.ndarray) -> int:
-    """Push the cart towards where the pole is falling (0 left, 1 right)."""
-    return int(np.asarray(obs) @ BALANCE_WEIGHTS > 0)
-
-
-def push_right_policy(obs: np.ndarray) -> int:
-    """Always push right: the pole falls within a few dozen steps."""
-    return 1
-
-
-def frozen_lake_policy(obs: int) -> int:
-    """The fixed table :data:`FROZEN_LAKE_POLICY`."""
-    return int(FROZEN_LAKE_POLICY[int(obs)])
-
-
-class TablePolicy(Portable):
-    """A deterministic tabular policy: ``action = table[obs]``."""
-
-    def __init__(self, table):
-        self.table = np.asarray(table, dtype=np.int64)
-
-    def portable_args(self) -> dict:
-        return {"table": self.table}
-
-    def __call__(self, obs) -> int:
-        return int(self.table[int(obs)])
-
-
-class LinearFeedbackPolicy(Portable):
-    """A continuous controller ``action = clip([obs . gains], low, high)``, shape ``(1,)``."""
-
-    def __init__(self, gains, low: float, high: float):
-        self.gains = np.asarray(gains, dtype=np.float64)
-        self.low, self.high = float(low), float(high)
-
-    def portable_args(self) -> dict:
-        return {"gains": self.gains, "low": self.low, "high": self.high}
-
-    def __call__(self, obs) -> np.ndarray:
-        return np.clip(np.array([np.asarray(obs) @ self.gains]), self.low, self.high)
-
-
-class ConstantPolicy(Portable):
-    """Always the same discrete action."""
-
-    def __init__(self, action: int):
-        self.action = int(action)
-
-    def portable_args(self) -> dict:
-        return {"action": self.action}
-
-    def __call__(self, obs) -> int:
-        return self.action
-
-
-class RecordingPolicy(Portable):
-    """Wraps a policy and records every observation it is shown."""
-
-    sync = ("seen",)
-
-    def __init__(self, policy: Callable):
-        self.policy = policy
-        self.seen: list[np.ndarray] = []
-
-    def portable_args(self) -> dict:
-        return {"policy": self.policy}
-
-    def __call__(self, obs):
-        self.seen.append(np.array(obs, copy=True))
-        return self.policy(obs)
-
-
-def make_env(env_id: str, **kwargs):
-    """``gymnasium.make`` with the course's defaults."""
-    return gym.make(env_id, **kwargs)
-
-
-class RecordSeeds(gym.Wrapper, Portable):
-    """An env that logs the seed of every ``reset``, to check which episodes were run."""
-
-    sync = ("reset_seeds",)
-
-    def __init__(self, env_id: str, env_kwargs: dict | None = None):
-        super().__init__(make_env(env_id, **(env_kwargs or {})))
-        self.env_id, self.env_kwargs = env_id, dict(env_kwargs or {})
-        self.reset_seeds: list[int | None] = []
-
-    def portable_args(self) -> dict:
-        return {"env_id": self.env_id, "env_kwargs": self.env_kwargs}
-
-    def reset(self, *, seed=None, options=None):
-        self.reset_seeds.append(seed)
-        return self.env.reset(seed=seed, options=options)
+from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
+    BALANCE_WEIGHTS,
+    FROZEN_LAKE_POLICY,
+    CartPoleReturn,
+    ConstantPolicy,
+    CountingQuadratic,
+    LinearFeedbackPolicy,
+    RecordingPolicy,
+    RecordSeeds,
+    TablePolicy,
+    balancing_policy,
+    frozen_lake_policy,
+    make_env,
+    push_right_policy,
+)
 
 
 def _seed_recording_env(env_id: str, **kwargs):
@@ -658,60 +568,6 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 # (d) the cross-entropy method
 # ---------------------------------------------------------------------------------------------
-
-
-class CountingQuadratic(Portable):
-    """f(theta) = -||theta - c||^2, with a call counter; its maximum is at c."""
-
-    sync = ("calls",)
-
-    def __init__(self, center: np.ndarray):
-        self.center = np.asarray(center, dtype=np.float64)
-        self.calls = 0
-
-    def portable_args(self) -> dict:
-        return {"center": self.center}
-
-    def __call__(self, theta) -> float:
-        self.calls += 1
-        theta = np.asarray(theta, dtype=np.float64)
-        if theta.shape != self.center.shape:
-            fail(f"the objective was called with theta of shape {theta.shape}; expected "
-                 f"{self.center.shape}, one parameter vector per call")
-        return -float(np.sum((theta - self.center) ** 2))
-
-
-class CartPoleReturn(Portable):
-    """The return of the linear policy ``a = [obs . w + b > 0]`` on one CartPole-v1 episode."""
-
-    sync = ("calls",)
-
-    def __init__(self, seed: int, max_steps: int = 500):
-        self.env = make_env("CartPole-v1")
-        self.seed = seed
-        self.max_steps = max_steps
-        self.calls = 0
-
-    def portable_args(self) -> dict:
-        return {"seed": self.seed, "max_steps": self.max_steps}
-
-    def episode(self, theta: np.ndarray, seed: int) -> float:
-        theta = np.asarray(theta, dtype=np.float64)
-        obs, _ = self.env.reset(seed=seed)
-        total = 0.0
-        for _ in range(self.max_steps):
-            obs, reward, terminated, truncated, _ = self.env.step(int(obs @ theta[:-1] + theta[-1] > 0))
-            total += float(reward)
-            if terminated or truncated:
-                break
-        return total
-
-    def __call__(self, theta) -> float:
-        self.calls += 1
-        return self.episode(theta, 1_000_003 * self.seed + self.calls)
-
-    def close(self) -> None:
-        self.env.close()
 
 
 def _result_fields(result, describe: str, dim: int) -> tuple[np.ndarray, np.ndarray, list]:

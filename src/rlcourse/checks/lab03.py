@@ -23,7 +23,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rlcourse.bridge import Portable
 from rlcourse.checks import call, fail, gradient, register
 from rlcourse.checks.lab01 import RecordSeeds
 from rlcourse.checks.lab02 import close, diagnose, first_mismatch
@@ -33,6 +32,9 @@ from rlcourse.mdp import (
     sample_episodes,
     softmax_policy,
     tiny_mdp,
+)
+from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
+    HashPolicy,
 )
 from rlcourse.sampling import Batch
 
@@ -717,35 +719,6 @@ def check_kstep_advantages(kstep_advantages: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 # (f) collect_batch
 # ---------------------------------------------------------------------------------------------
-
-
-class HashPolicy(Portable):
-    """A deterministic policy whose action is a pseudo-random function of the observation.
-
-    Its answers look random, so episodes vary, yet anyone can recompute them from ``obs``.
-    ``n_calls`` counts ``act`` calls.
-    """
-
-    sync = ("n_calls",)
-
-    def __init__(self, n_actions: int = 0, low: float = -1.0, high: float = 1.0, act_dim: int = 0):
-        self.n_actions, self.low, self.high, self.act_dim = int(n_actions), low, high, int(act_dim)
-        self.n_calls = 0
-
-    def portable_args(self) -> dict:
-        return {"n_actions": self.n_actions, "low": self.low, "high": self.high,
-                "act_dim": self.act_dim}
-
-    def action(self, obs):
-        digest = np.asarray(obs, dtype=np.float64).ravel()
-        u = (np.abs(np.sin(digest @ np.arange(1, digest.size + 1) * 1000.0)))
-        if self.n_actions:
-            return int(u * 997) % self.n_actions
-        return np.full(self.act_dim, self.low + (self.high - self.low) * u, dtype=np.float32)
-
-    def act(self, obs):
-        self.n_calls += 1
-        return self.action(obs)
 
 
 _BATCH_FIELDS = ("obs", "actions", "rewards", "terminated", "truncated", "next_obs", "timesteps",

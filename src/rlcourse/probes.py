@@ -1,0 +1,491 @@
+"""The helpers that checks hand to student code: policies, objectives, recorders, envs.
+
+Everything here is rebuilt in the student's kernel while a submission is graded (see
+:mod:`rlcourse.portable`), so this module must import in the grading sandbox and hold no
+answers: no reference solution and no definition of a mistake, only the objects an exercise
+is run on. The objectives of lab 02 carry the closed-form gradients of their expectations,
+which the lab itself shows beside the students' estimates.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from rlcourse.portable import Portable, fail
+
+# ---------------------------------------------------------------------------------------------
+# lab 01: rollouts, returns and the cross-entropy method
+# ---------------------------------------------------------------------------------------------
+
+
+# A hand-tuned linear controller that keeps CartPole's pole up for 500 steps from every start
+# we tried; used where a case needs an episode that is only ever cut off, never ended.
+BALANCE_WEIGHTS = np.array([0.0, 0.5, 1.0, 1.5])
+
+
+# A deterministic FrozenLake-4x4 policy, one action per state (0 left, 1 down, 2 right, 3 up).
+# On the slippery lake it reaches the goal in about 3 of 4 episodes.
+FROZEN_LAKE_POLICY = np.array([0, 3, 3, 3, 0, 0, 0, 0, 3, 1, 0, 0, 0, 2, 1, 0])
+
+
+def balancing_policy(obs: np.ndarray) -> int:
+    """Push the cart towards where the pole is falling (0 left, 1 right)."""
+    return int(np.asarray(obs) @ BALANCE_WEIGHTS > 0)
+
+
+def push_right_policy(obs: np.ndarray) -> int:
+    """Always push right: the pole falls within a few dozen steps."""
+    return 1
+
+
+def frozen_lake_policy(obs: int) -> int:
+    """The fixed table :data:`FROZEN_LAKE_POLICY`."""
+    return int(FROZEN_LAKE_POLICY[int(obs)])
+
+
+class TablePolicy(Portable):
+    """A deterministic tabular policy: ``action = table[obs]``."""
+
+    def __init__(self, table):
+        self.table = np.asarray(table, dtype=np.int64)
+
+    def portable_args(self) -> dict:
+        return {"table": self.table}
+
+    def __call__(self, obs) -> int:
+        return int(self.table[int(obs)])
+
+
+class LinearFeedbackPolicy(Portable):
+    """A continuous controller ``action = clip([obs . gains], low, high)``, shape ``(1,)``."""
+
+    def __init__(self, gains, low: float, high: float):
+        self.gains = np.asarray(gains, dtype=np.float64)
+        self.low, self.high = float(low), float(high)
+
+    def portable_args(self) -> dict:
+        return {"gains": self.gains, "low": self.low, "high": self.high}
+
+    def __call__(self, obs) -> np.ndarray:
+        return np.clip(np.array([np.asarray(obs) @ self.gains]), self.low, self.high)
+
+
+class ConstantPolicy(Portable):
+    """Always the same discrete action."""
+
+    def __init__(self, action: int):
+        self.action = int(action)
+
+    def portable_args(self) -> dict:
+        return {"action": self.action}
+
+    def __call__(self, obs) -> int:
+        return self.action
+
+
+class RecordingPolicy(Portable):
+    """Wraps a policy and records every observation it is shown."""
+
+    sync = ("seen",)
+
+    def __init__(self, policy: Callable):
+        self.policy = policy
+        self.seen: list[np.ndarray] = []
+
+    def portable_args(self) -> dict:
+        return {"policy": self.policy}
+
+    def __call__(self, obs):
+        self.seen.append(np.array(obs, copy=True))
+        return self.policy(obs)
+
+
+def make_env(env_id: str, **kwargs):
+    """``gymnasium.make`` with the course's defaults."""
+    return gym.make(env_id, **kwargs)
+
+
+class RecordSeeds(gym.Wrapper, Portable):
+    """An env that logs the seed of every ``reset``, to check which episodes were run."""
+
+    sync = ("reset_seeds",)
+
+    def __init__(self, env_id: str, env_kwargs: dict | None = None):
+        super().__init__(make_env(env_id, **(env_kwargs or {})))
+        self.env_id, self.env_kwargs = env_id, dict(env_kwargs or {})
+        self.reset_seeds: list[int | None] = []
+
+    def portable_args(self) -> dict:
+        return {"env_id": self.env_id, "env_kwargs": self.env_kwargs}
+
+    def reset(self, *, seed=None, options=None):
+        self.reset_seeds.append(seed)
+        return self.env.reset(seed=seed, options=options)
+
+
+class CountingQuadratic(Portable):
+    """f(theta) = -||theta - c||^2, with a call counter; its maximum is at c."""
+
+    sync = ("calls",)
+
+    def __init__(self, center: np.ndarray):
+        self.center = np.asarray(center, dtype=np.float64)
+        self.calls = 0
+
+    def portable_args(self) -> dict:
+        return {"center": self.center}
+
+    def __call__(self, theta) -> float:
+        self.calls += 1
+        theta = np.asarray(theta, dtype=np.float64)
+        if theta.shape != self.center.shape:
+            fail(f"the objective was called with theta of shape {theta.shape}; expected "
+                 f"{self.center.shape}, one parameter vector per call")
+        return -float(np.sum((theta - self.center) ** 2))
+
+
+class CartPoleReturn(Portable):
+    """The return of the linear policy ``a = [obs . w + b > 0]`` on one CartPole-v1 episode."""
+
+    sync = ("calls",)
+
+    def __init__(self, seed: int, max_steps: int = 500):
+        self.env = make_env("CartPole-v1")
+        self.seed = seed
+        self.max_steps = max_steps
+        self.calls = 0
+
+    def portable_args(self) -> dict:
+        return {"seed": self.seed, "max_steps": self.max_steps}
+
+    def episode(self, theta: np.ndarray, seed: int) -> float:
+        theta = np.asarray(theta, dtype=np.float64)
+        obs, _ = self.env.reset(seed=seed)
+        total = 0.0
+        for _ in range(self.max_steps):
+            action = int(obs @ theta[:-1] + theta[-1] > 0)
+            obs, reward, terminated, truncated, _ = self.env.step(action)
+            total += float(reward)
+            if terminated or truncated:
+                break
+        return total
+
+    def __call__(self, theta) -> float:
+        self.calls += 1
+        return self.episode(theta, 1_000_003 * self.seed + self.calls)
+
+    def close(self) -> None:
+        self.env.close()
+
+# ---------------------------------------------------------------------------------------------
+# lab 02: objectives with closed-form gradients of their expectations
+# ---------------------------------------------------------------------------------------------
+
+
+def _is_torch(x) -> bool:
+    return type(x).__module__.split(".")[0] == "torch"
+
+
+def _as_float_rows(x, dim: int) -> np.ndarray:
+    if _is_torch(x):
+        x = x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64).reshape(-1, dim)
+
+
+class GaussianObjective(Portable):
+    """A function ``f`` of points ``x`` of shape ``(n, d)`` (or one point ``(d,)``) that records
+    where it was evaluated, with the closed-form gradient of ``E[f(x)]`` for a diagonal Gaussian.
+
+    ``f(x)`` takes numpy arrays (returns numpy) or torch tensors (returns a tensor that autograd
+    can differentiate with respect to ``x``). Subclasses define ``_value``, ``grad_x`` and
+    ``exact_gradient``.
+
+    Attributes:
+        n_calls: how many times ``f`` was called.
+        n_points: how many points (rows) it saw in all.
+        n_distinct: how many different points it saw.
+        point_sum, point_sq_sum: ``(d,)`` sums of the points and of their squares.
+    """
+
+    sync = ("n_calls", "n_points", "n_distinct", "point_sum", "point_sq_sum")
+    name = "f"
+
+    def __init__(self, dim: int):
+        self.dim = int(dim)
+        self.n_calls = 0
+        self.n_points = 0
+        self.n_distinct = 0
+        self.point_sum = np.zeros(self.dim)
+        self.point_sq_sum = np.zeros(self.dim)
+        self._seen: set[bytes] = set()
+
+    def fresh(self) -> GaussianObjective:
+        """The same function with its records cleared."""
+        return type(self)(**self.portable_args())
+
+    def _record(self, x) -> None:
+        rows = _as_float_rows(x, self.dim)
+        self.n_calls += 1
+        self.n_points += rows.shape[0]
+        self._seen.update(row.tobytes() for row in rows)
+        self.n_distinct = len(self._seen)
+        self.point_sum = self.point_sum + rows.sum(axis=0)
+        self.point_sq_sum = self.point_sq_sum + (rows**2).sum(axis=0)
+
+    def __call__(self, x):
+        if not _is_torch(x):
+            x = np.asarray(x, dtype=np.float64)
+        if x.shape[-1:] != (self.dim,):
+            fail(f"{self.name} was called with an array of shape {tuple(x.shape)}; it takes points "
+                 f"of shape (n, {self.dim}), one row per sample")
+        self._record(x)
+        return self._value(x)
+
+    def value(self, x: np.ndarray) -> np.ndarray:
+        """``f(x)`` for ``(n, d)`` numpy points, without recording: ``(n,)``."""
+        return np.asarray(self._value(np.asarray(x, dtype=np.float64)), dtype=np.float64)
+
+    def _value(self, x):
+        raise NotImplementedError
+
+    def grad_x(self, x: np.ndarray) -> np.ndarray:
+        """``grad_x f(x)`` for ``(n, d)`` points: ``(n, d)``."""
+        raise NotImplementedError
+
+    def exact_gradient(self, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:
+        """``(2d,)``: the gradient of ``E[f(x)]``, ``x ~ N(mean, diag(exp(log_std))^2)``, with
+        respect to ``mean`` then ``log_std``."""
+        raise NotImplementedError
+
+
+def _like(x, array: np.ndarray):
+    """``array`` as a tensor matching ``x`` when ``x`` is a tensor, else as is."""
+    if _is_torch(x):
+        import torch
+
+        return torch.as_tensor(array, dtype=x.dtype, device=x.device)
+    return array
+
+
+class Linear(GaussianObjective):
+    """``f(x) = weights . x + bias``; ``grad_mean E[f] = weights``, ``grad_log_std E[f] = 0``."""
+
+    name = "linear f"
+
+    def __init__(self, weights, bias: float = 0.0):
+        self.weights = np.asarray(weights, dtype=np.float64)
+        self.bias = float(bias)
+        super().__init__(self.weights.shape[0])
+
+    def portable_args(self) -> dict:
+        return {"weights": self.weights, "bias": self.bias}
+
+    def _value(self, x):
+        return (x * _like(x, self.weights)).sum(-1) + self.bias
+
+    def grad_x(self, x):
+        return np.broadcast_to(self.weights, np.shape(x)).copy()
+
+    def exact_gradient(self, mean, log_std):
+        return np.concatenate([self.weights, np.zeros_like(self.weights)])
+
+
+class Quadratic(GaussianObjective):
+    """``f(x) = sum_i w_i (x_i - c_i)^2``.
+
+    ``E[f] = sum_i w_i ((mu_i - c_i)^2 + sigma_i^2)``, so ``grad_mu = 2 w (mu - c)`` and
+    ``grad_log_sigma = 2 w sigma^2``.
+    """
+
+    name = "quadratic f"
+
+    def __init__(self, weights, center):
+        self.weights = np.asarray(weights, dtype=np.float64)
+        self.center = np.asarray(center, dtype=np.float64)
+        super().__init__(self.weights.shape[0])
+
+    def portable_args(self) -> dict:
+        return {"weights": self.weights, "center": self.center}
+
+    def _value(self, x):
+        return (_like(x, self.weights) * (x - _like(x, self.center)) ** 2).sum(-1)
+
+    def grad_x(self, x):
+        return 2 * self.weights * (np.asarray(x) - self.center)
+
+    def exact_gradient(self, mean, log_std):
+        std = np.exp(log_std)
+        return np.concatenate([2 * self.weights * (mean - self.center),
+                               2 * self.weights * std**2])
+
+
+class Cosine(GaussianObjective):
+    """``f(x) = sum_i cos(omega_i x_i)``.
+
+    ``E[cos(omega x)] = cos(omega mu) exp(-omega^2 sigma^2 / 2)``, so
+    ``grad_mu = -omega sin(omega mu) e^(-omega^2 sigma^2 / 2)`` and
+    ``grad_log_sigma = -omega^2 sigma^2 cos(omega mu) e^(-omega^2 sigma^2 / 2)``.
+    """
+
+    name = "cosine f"
+
+    def __init__(self, omega):
+        self.omega = np.asarray(omega, dtype=np.float64)
+        super().__init__(self.omega.shape[0])
+
+    def portable_args(self) -> dict:
+        return {"omega": self.omega}
+
+    def _value(self, x):
+        if _is_torch(x):
+            import torch
+
+            return torch.cos(x * _like(x, self.omega)).sum(-1)
+        return np.cos(x * self.omega).sum(-1)
+
+    def grad_x(self, x):
+        return -self.omega * np.sin(np.asarray(x) * self.omega)
+
+    def exact_gradient(self, mean, log_std):
+        var = np.exp(2 * log_std)
+        damp = np.exp(-0.5 * self.omega**2 * var)
+        return np.concatenate([-self.omega * np.sin(self.omega * mean) * damp,
+                               -self.omega**2 * var * np.cos(self.omega * mean) * damp])
+
+
+def tail_probability(threshold: float, mean: float, log_std: float) -> float:
+    """``P(x > threshold)`` for ``x ~ N(mean, exp(log_std)^2)``, written with ``erfc``."""
+    return 0.5 * math.erfc((threshold - mean) / (math.exp(log_std) * math.sqrt(2.0)))
+
+
+class Step(GaussianObjective):
+    """``f(x) = 1 if x_0 > threshold else 0``: discontinuous, and flat everywhere else.
+
+    With torch input it returns ``(x_0 > threshold) + 0 * x_0``: the derivative of a step is 0
+    wherever it exists, and keeping ``x`` in the graph makes autograd report that 0 instead of
+    an error.
+    """
+
+    name = "step f"
+
+    def __init__(self, threshold: float, dim: int = 1):
+        self.threshold = float(threshold)
+        super().__init__(dim)
+
+    def portable_args(self) -> dict:
+        return {"threshold": self.threshold, "dim": self.dim}
+
+    def _value(self, x):
+        first = x[..., 0]
+        if _is_torch(x):
+            return (first > self.threshold).to(x.dtype) + 0.0 * first
+        return (first > self.threshold).astype(np.float64)
+
+    def grad_x(self, x):
+        return np.zeros(np.shape(x))
+
+    def exact_gradient(self, mean, log_std):
+        """Finite differences of :func:`tail_probability` (the first coordinate only)."""
+        out = np.zeros(2 * self.dim)
+        h = 1e-6
+        c, mu, ls = self.threshold, float(mean[0]), float(log_std[0])
+        out[0] = (tail_probability(c, mu + h, ls) - tail_probability(c, mu - h, ls)) / (2 * h)
+        out[self.dim] = (tail_probability(c, mu, ls + h)
+                         - tail_probability(c, mu, ls - h)) / (2 * h)
+        return out
+
+
+class RewardTable(Portable):
+    """``f(a) = rewards[a]`` for actions ``a`` in ``0..k-1``; records how often each was seen.
+
+    For ``a ~ softmax(logits)``, ``E[f] = sum_a pi_a r_a`` and its gradient with respect to the
+    logits is ``pi * (r - pi . r)``.
+
+    Attributes:
+        n_calls: how many times ``f`` was called.
+        counts: ``(k,)`` how many times each action was passed in.
+    """
+
+    sync = ("n_calls", "counts")
+    name = "reward table f"
+
+    def __init__(self, rewards):
+        self.rewards = np.asarray(rewards, dtype=np.float64)
+        self.n_calls = 0
+        self.counts = np.zeros(self.rewards.shape[0], dtype=np.int64)
+
+    def portable_args(self) -> dict:
+        return {"rewards": self.rewards}
+
+    def fresh(self) -> RewardTable:
+        return RewardTable(self.rewards)
+
+    def __call__(self, actions):
+        if _is_torch(actions):
+            actions = actions.detach().cpu().numpy()
+        actions = np.asarray(actions)
+        if not np.issubdtype(actions.dtype, np.integer):
+            fail(f"the reward table f was called with {actions.dtype} values; pass integer "
+                 "actions (indices 0..k-1)")
+        k = self.rewards.shape[0]
+        if actions.size and (actions.min() < 0 or actions.max() >= k):
+            fail(f"the reward table f was called with action {int(actions.max())}; actions run "
+                 f"from 0 to {k - 1}")
+        self.n_calls += 1
+        self.counts = self.counts + np.bincount(actions.reshape(-1), minlength=k)
+        return self.rewards[actions]
+
+    def exact_gradient(self, logits: np.ndarray) -> np.ndarray:
+        probs = softmax(logits)
+        return probs * (self.rewards - probs @ self.rewards)
+
+    def per_sample_std(self, logits: np.ndarray) -> np.ndarray:
+        """``(k,)``: the exact standard deviation of one term ``r_a (onehot(a) - pi)``."""
+        probs = softmax(logits)
+        terms = self.rewards[:, None] * (np.eye(probs.shape[0]) - probs)  # row a: the term for a
+        mean = probs @ terms
+        return np.sqrt(np.maximum(probs @ terms**2 - mean**2, 0.0))
+
+
+def softmax(logits: np.ndarray) -> np.ndarray:
+    """``softmax`` over the last axis, with the max subtracted first."""
+    shifted = np.asarray(logits, dtype=np.float64) - np.max(logits, axis=-1, keepdims=True)
+    e = np.exp(shifted)
+    return e / e.sum(axis=-1, keepdims=True)
+
+# ---------------------------------------------------------------------------------------------
+# lab 03: batch collection
+# ---------------------------------------------------------------------------------------------
+
+
+class HashPolicy(Portable):
+    """A deterministic policy whose action is a pseudo-random function of the observation.
+
+    Its answers look random, so episodes vary, yet anyone can recompute them from ``obs``.
+    ``n_calls`` counts ``act`` calls.
+    """
+
+    sync = ("n_calls",)
+
+    def __init__(self, n_actions: int = 0, low: float = -1.0, high: float = 1.0, act_dim: int = 0):
+        self.n_actions, self.low, self.high, self.act_dim = int(n_actions), low, high, int(act_dim)
+        self.n_calls = 0
+
+    def portable_args(self) -> dict:
+        return {"n_actions": self.n_actions, "low": self.low, "high": self.high,
+                "act_dim": self.act_dim}
+
+    def action(self, obs):
+        digest = np.asarray(obs, dtype=np.float64).ravel()
+        u = (np.abs(np.sin(digest @ np.arange(1, digest.size + 1) * 1000.0)))
+        if self.n_actions:
+            return int(u * 997) % self.n_actions
+        return np.full(self.act_dim, self.low + (self.high - self.low) * u, dtype=np.float32)
+
+    def act(self, obs):
+        self.n_calls += 1
+        return self.action(obs)
