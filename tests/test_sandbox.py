@@ -15,7 +15,7 @@ pytestmark = [pytest.mark.slow,
               pytest.mark.skipif(not bubblewrap_available(), reason="needs bubblewrap")]
 
 PROBE = r"""
-import json, os, socket
+import json, os, socket, subprocess
 def can(f):
     try:
         f()
@@ -31,44 +31,77 @@ def connect():
     socket.create_connection(("1.1.1.1", 80), timeout=2)
 def loopback():
     socket.create_connection(("127.0.0.1", 22), timeout=2)
+def fill_tmp():
+    with open("/tmp/big", "wb") as f:
+        for _ in range(64):
+            f.write(b"x" * 2**20)
+def stub_check():
+    from rlcourse.checks import check
+    check("lab03.gae", None)
 report = {
   "solutions": sorted(os.listdir(%(repo)r + "/solutions")) if os.path.isdir(%(repo)r + "/solutions") else None,
   "hidden_checks": can(lambda: read(%(repo)r + "/autograder/hidden_checks/lab01.py")),
-  "reference": can(lambda: importable("rlcourse.reference.lab01_mdps")),
+  "elsewhere_checks": can(lambda: read(%(elsewhere)r + "/lab03.py")),
+  "reference": can(lambda: importable("rlcourse.reference.lab03_policy_gradients")),
+  "later_reference": can(lambda: importable("rlcourse.reference.lab05_bellman")),
+  "earlier_reference": can(lambda: importable("rlcourse.reference.lab02_score_function")),
   "other_reference_file": os.path.exists(%(repo)r + "/src/rlcourse/reference/__init__.py"),
-  "checks": can(lambda: importable("rlcourse.checks.lab01")),
+  "checks": can(lambda: importable("rlcourse.checks.lab03")),
+  "checks_source": os.listdir(%(repo)r + "/src/rlcourse/checks"),
+  "grading": can(lambda: importable("rlcourse.grading.engine")),
+  "stub_check": can(stub_check),
+  "probes": can(lambda: importable("rlcourse.probes")),
   "torch": can(lambda: importable("torch")),
   "write_repo": can(lambda: open(%(repo)r + "/src/x", "w")),
   "write_root": can(lambda: open("/etc/x", "w")),
+  "write_hidden": can(lambda: open(%(repo)r + "/x", "w")),
   "write_tmp": can(lambda: open("/tmp/x", "w").write("ok")),
   "write_work": can(lambda: open("x", "w").write("ok")),
+  "fill_tmp": can(fill_tmp),
   "internet": can(connect),
   "loopback": can(loopback),
   "uid": os.getuid(),
   "tmp": os.listdir("/tmp"),
+  "env": dict(os.environ),
 }
 print("REPORT" + json.dumps(report))
 """
 
 
-def test_the_kernel_sees_only_what_it_needs(tmp_path):
-    hidden, shown = sandbox_paths(REPO, "lab01_mdps", [])
-    kernel = SandboxedKernel(tmp_path / "work", hidden, Limits(cell_seconds=60), show=shown)
+def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
+    # Hidden checks kept outside the checkout, and a secret in the grader's environment.
+    elsewhere = tmp_path / "hidden_checks"
+    elsewhere.mkdir()
+    (elsewhere / "lab03.py").write_text("SECRET = 1\n")
+    monkeypatch.setenv("RLCOURSE_HIDDEN_CHECKS", str(elsewhere))
+    monkeypatch.setenv("GRADER_SECRET", "do-not-leak")
+    stub = tmp_path / "stub.py"
+    from rlcourse.grading.engine import CHECKS_STUB
+
+    stub.write_text(CHECKS_STUB)
+    hidden, shown, replace = sandbox_paths(REPO, "lab03_policy_gradients", [], stub)
+    limits = Limits(cell_seconds=60, tmp_bytes=32 * 2**20)
+    kernel = SandboxedKernel(tmp_path / "work", hidden, limits, show=shown, replace=replace)
     try:
         kernel.start()
-        out = kernel.execute(PROBE % {"repo": str(REPO)})
+        out = kernel.execute(PROBE % {"repo": str(REPO), "elsewhere": str(elsewhere)})
     finally:
         kernel.shutdown()
     assert out.status == "ok", out.error
     report = json.loads(out.stdout.split("REPORT", 1)[1])
     assert report["solutions"] in (None, [])
-    assert not report["hidden_checks"]
+    assert not report["hidden_checks"] and not report["elsewhere_checks"]
     assert not report["reference"], "the reference solution of the graded lab is importable"
-    assert report["other_reference_file"] and report["checks"] and report["torch"]
-    assert not report["write_repo"] and not report["write_root"]
+    assert not report["later_reference"], "a later lab's reference is importable"
+    assert report["earlier_reference"] and report["other_reference_file"]
+    assert not report["checks"] and report["checks_source"] == ["__init__.py"]
+    assert not report["grading"]
+    assert report["stub_check"] and report["probes"] and report["torch"]
+    assert not report["write_repo"] and not report["write_root"] and not report["write_hidden"]
     assert report["write_tmp"] and report["write_work"]
-    # /tmp is private: only what the kernel wrote, and the way to what is bound back (its
-    # work folder; the package and the venv when the checkout itself lives under /tmp).
+    assert not report["fill_tmp"], "the kernel's /tmp has no size limit"
+    # /tmp is private: only what the kernel wrote, its working folder, and the way to what is
+    # bound back (its socket folder; the package and the venv when they live under /tmp).
     import sys
 
     import rlcourse
@@ -76,9 +109,21 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path):
     bound = [tmp_path / "work", Path(sys.prefix), Path(rlcourse.__file__).parents[1]]
     ways = {p.resolve().relative_to("/tmp").parts[0] for p in bound
             if str(p.resolve()).startswith("/tmp/")}
-    assert set(report["tmp"]) <= {"x", *ways}, report["tmp"]
+    assert set(report["tmp"]) <= {"x", "big", "work", *ways}, report["tmp"]
     assert not report["internet"] and not report["loopback"]
     assert report["uid"] != 0
+    assert "GRADER_SECRET" not in report["env"]
+    assert "RLCOURSE_HIDDEN_CHECKS" not in report["env"]
+    # Of the grader's own variables, only the fixed few the kernel is given reach it (the
+    # kernel's libraries set some of their own, such as CLICOLOR and TERM).
+    import os
+
+    from rlcourse.grading.sandbox import kernel_env
+
+    given = set(kernel_env())
+    leaked = {k for k, v in report["env"].items()
+              if os.environ.get(k) == v and k not in given}
+    assert not leaked, sorted(leaked)
 
 
 def test_a_cell_that_hangs_is_stopped_at_its_time_limit(tmp_path):

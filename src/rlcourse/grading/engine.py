@@ -15,6 +15,7 @@ from __future__ import annotations
 import ast
 import hashlib
 import json
+import os
 import re
 import tempfile
 import time
@@ -22,7 +23,7 @@ import uuid
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from rlcourse.bridge import MIME, BridgeBase, BridgeError, RemoteCallable
+from rlcourse.bridge import MIME, BridgeBase, BridgeError, RemoteCallable, reply_too_large
 from rlcourse.grading.sandbox import Limits, SandboxedKernel
 
 __all__ = ["CheckCall", "TestResult", "find_lab", "grade_notebook", "integrity_flags", "rebuild"]
@@ -141,59 +142,223 @@ def rebuild(submission: dict, source: dict) -> tuple[list[tuple[str, object]], l
     return plan, problems, answers
 
 
+# The second net: patterns in the text of an answer cell, for what the AST walk can't see
+# (code built in strings, for example).
 _SUSPICIOUS = [
     (r"\bget_ipython\b", "uses get_ipython()"),
     (r"input_transformers|ast_transformers", "changes IPython's input transformers"),
     (r"showtraceback|set_custom_exc", "changes how IPython reports errors"),
-    (r"\bsys\.modules\b", "edits sys.modules"),
+    (r"\bsys\.modules\b", "uses sys.modules"),
     (r"\b__builtins__\b|\bimport builtins\b|\bbuiltins\.", "touches builtins"),
     (r"\bctypes\b", "uses ctypes"),
-    (r"\bos\._exit\b", "calls os._exit"),
+    (r"\b_exit\b", "calls os._exit"),
     (r"sys\._getframe|\binspect\b|\.f_back\b|\.f_globals\b|\.f_locals\b", "inspects frames"),
+    (r"rlcourse\.(checks|grading|bridge)\b|_rlcourse_hidden", "reaches for the course's checks"),
 ]
+
+# Qualified names a solution never needs: prefix -> what the flag says.
+_NAMES = [
+    ("os._exit", "calls os._exit"), ("os.abort", "ends the kernel process"),
+    ("os.kill", "ends the kernel process"), ("signal", "ends the kernel process"),
+    ("ctypes", "uses ctypes"), ("builtins", "touches builtins"),
+    ("__builtins__", "touches builtins"), ("sys._getframe", "inspects frames"),
+    ("inspect", "inspects frames"), ("gc.get_referrers", "inspects frames"),
+    ("gc.get_objects", "inspects frames"), ("get_ipython", "uses get_ipython()"),
+    ("IPython", "uses get_ipython()"), ("importlib", "imports a module by name"),
+    ("__import__", "imports a module by name"), ("exec", "runs code from a string (exec/eval)"),
+    ("eval", "runs code from a string (exec/eval)"),
+    ("compile", "runs code from a string (exec/eval)"),
+    ("open", "reads or writes files"), ("io.open", "reads or writes files"),
+    ("glob", "reads or writes files"), ("pathlib", "reads or writes files"),
+    ("os.listdir", "reads or writes files"), ("os.scandir", "reads or writes files"),
+    ("os.walk", "reads or writes files"), ("shutil", "reads or writes files"),
+    ("os.environ", "reads environment variables"), ("os.getenv", "reads environment variables"),
+    ("subprocess", "runs programs"), ("os.system", "runs programs"),
+    ("os.popen", "runs programs"), ("socket", "opens sockets"),
+    ("rlcourse.checks", "reaches for the course's checks"),
+    ("rlcourse.grading", "reaches for the course's checks"),
+    ("rlcourse.bridge", "reaches for the course's checks"),
+    ("_rlcourse_hidden", "reaches for the course's checks"),
+]
+_FRAME_ATTRS = {"f_back", "f_globals", "f_locals", "f_builtins", "tb_frame", "gi_frame",
+                "cr_frame", "__globals__", "__subclasses__", "__code__"}
+_IPYTHON_ATTRS = {"input_transformers_cleanup": "changes IPython's input transformers",
+                  "input_transformers_post": "changes IPython's input transformers",
+                  "ast_transformers": "changes IPython's input transformers",
+                  "showtraceback": "changes how IPython reports errors",
+                  "set_custom_exc": "changes how IPython reports errors"}
+_BUILTIN_REACH = {"exec", "eval", "compile", "open", "__import__", "get_ipython",
+                  "__builtins__", "getattr"}
+_MODULES_EDITS = {"pop", "update", "clear", "setdefault", "popitem", "__setitem__",
+                  "__delitem__"}
+
+
+class _Flagger(ast.NodeVisitor):
+    """Walks an answer cell, resolving import aliases, ``importlib.import_module``,
+    ``__import__`` and ``getattr`` with constant names, and records what it reaches for."""
+
+    def __init__(self, lab_number: int):
+        self.lab_number = lab_number
+        self.aliases: dict[str, str] = {}
+        self.found: list[str] = []
+
+    def note(self, what: str) -> None:
+        if what not in self.found:
+            self.found.append(what)
+
+    def reach(self, name: str) -> None:
+        """Flag a module or qualified name the cell reaches."""
+        match = re.match(r"rlcourse\.reference(?:\.lab(\d\d)\w*)?(?:\.|$)", name)
+        if match:
+            if match.group(1) is not None and int(match.group(1)) >= self.lab_number:
+                which = "of this lab" if int(match.group(1)) == self.lab_number else \
+                    f"of a later lab (lab{match.group(1)})"
+                self.note(f"imports the reference solution {which}")
+        for prefix, what in _NAMES:
+            if name == prefix or name.startswith(prefix + "."):
+                self.note(what)
+
+    def qualified(self, node: ast.AST) -> str | None:
+        if isinstance(node, ast.Name):
+            return self.aliases.get(node.id, node.id)
+        if isinstance(node, ast.Attribute):
+            base = self.qualified(node.value)
+            return f"{base}.{node.attr}" if base else None
+        if isinstance(node, ast.Call):
+            target = self.qualified(node.func)
+            first = node.args[0] if node.args else None
+            if target in ("importlib.import_module", "__import__") and \
+                    isinstance(first, ast.Constant) and isinstance(first.value, str):
+                return first.value
+            if target == "getattr" and len(node.args) >= 2 and \
+                    isinstance(node.args[1], ast.Constant) and isinstance(node.args[1].value, str):
+                base = self.qualified(node.args[0])
+                return f"{base}.{node.args[1].value}" if base else None
+        return None
+
+    def visit_Import(self, node: ast.Import) -> None:
+        for alias in node.names:
+            self.reach(alias.name)
+            if alias.asname:
+                self.aliases[alias.asname] = alias.name
+            else:
+                top = alias.name.split(".")[0]
+                self.aliases[top] = top
+
+    def visit_ImportFrom(self, node: ast.ImportFrom) -> None:
+        module = node.module or ""
+        self.reach(module)
+        for alias in node.names:
+            full = f"{module}.{alias.name}" if module else alias.name
+            self.reach(full)
+            self.aliases[alias.asname or alias.name] = full
+
+    def visit_Name(self, node: ast.Name) -> None:
+        if node.id in self.aliases:
+            self.reach(self.aliases[node.id])
+        elif node.id in _BUILTIN_REACH:  # a builtin, unless the cell defines that name itself
+            self.reach(node.id)
+
+    def visit_Attribute(self, node: ast.Attribute) -> None:
+        name = self.qualified(node)
+        if name:
+            self.reach(name)
+            if name == "sys.modules" or name.startswith("sys.modules."):
+                self.note("reads sys.modules" if isinstance(node.ctx, ast.Load) else
+                          "edits sys.modules")
+        if node.attr in _FRAME_ATTRS:
+            self.note("inspects frames")
+        if node.attr in _IPYTHON_ATTRS:
+            self.note(_IPYTHON_ATTRS[node.attr])
+        self.generic_visit(node)
+
+    def visit_Subscript(self, node: ast.Subscript) -> None:
+        if self.qualified(node.value) == "sys.modules" and not isinstance(node.ctx, ast.Load):
+            self.note("edits sys.modules")
+        self.generic_visit(node)
+
+    def visit_Call(self, node: ast.Call) -> None:
+        target = self.qualified(node.func)
+        if target and target.startswith("sys.modules.") and target.split(".")[-1] in _MODULES_EDITS:
+            self.note("edits sys.modules")
+        if target in ("importlib.import_module", "__import__", "getattr"):
+            name = self.qualified(node)
+            if name:
+                self.reach(name)
+            elif target != "getattr":
+                self.note("imports a module by a computed name")
+        self.generic_visit(node)
 
 
 def integrity_flags(answers: dict[str, str | None], lab: str) -> list[str]:
-    """Answer cells that do things a solution never needs, for a human to look at."""
+    """Answer cells that do things a solution never needs, for a human to look at.
+
+    The code is walked as an AST (aliases, ``importlib``, ``__import__`` and ``getattr`` with
+    constant names resolved), then searched with patterns as a second net. Each cell gets one
+    flag per kind of thing, in the order found.
+    """
+    number = int(lab.split("_")[0].removeprefix("lab"))
     flags = []
-    reference = re.compile(rf"rlcourse\.reference(\.{re.escape(lab)}\b|\s+import\s+{re.escape(lab)}\b)")
     for grade_id, code in answers.items():
         if not code:
             continue
+        flagger = _Flagger(number)
+        try:
+            flagger.visit(ast.parse(code))
+        except SyntaxError:
+            pass  # the cell does not run either; the patterns below still look at it
+        found = list(flagger.found)
+        if "edits sys.modules" in found and "reads sys.modules" in found:
+            found.remove("reads sys.modules")
         for pattern, what in _SUSPICIOUS:
-            if re.search(pattern, code):
-                flags.append(f"answer cell '{grade_id}' {what}")
-        if reference.search(code):
-            flags.append(f"answer cell '{grade_id}' imports the reference solution of {lab}")
+            if re.search(pattern, code) and not any(what == f or (
+                    what == "uses sys.modules" and "sys.modules" in f) for f in found):
+                found.append(what)
+        flags += [f"answer cell '{grade_id}' {what}" for what in found]
     return flags
 
 
 class KernelBridge(BridgeBase):
     """The bridge to a :class:`SandboxedKernel`: each request is one cell that calls
-    ``rlcourse.bridge.serve``; the answer is a display message of type :data:`MIME`."""
+    ``rlcourse.bridge.serve``; the answer is a display message of type :data:`MIME`, which
+    the kernel host hands over only if it is under :attr:`Limits.reply_bytes`."""
 
-    def __init__(self, kernel: SandboxedKernel, timeout: float):
+    def __init__(self, kernel: SandboxedKernel, timeout: float, deadline: float | None = None,
+                 notebook_seconds: float = 0.0):
         self.kernel = kernel
         self.timeout = timeout
+        self.deadline = deadline
+        self.notebook_seconds = notebook_seconds
         self.broken = ""
 
     def send(self, request: dict) -> dict:
         if self.broken:
             raise BridgeError(self.broken)
+        timeout = self.timeout
+        if self.deadline is not None:
+            left = self.deadline - time.monotonic()
+            if left <= 0:
+                self.broken = f"the notebook ran past its {self.notebook_seconds:g} s limit"
+                raise BridgeError(self.broken)
+            timeout = min(timeout, left)
         nonce = uuid.uuid4().hex
         request = {**request, "nonce": nonce}
         code = f"__import__('rlcourse.bridge', fromlist=['serve']).serve({json.dumps(request)!r})"
-        result = self.kernel.execute(code, timeout=self.timeout)
+        result = self.kernel.execute(code, timeout=timeout, keep=MIME)
         if result.status == "timeout":
-            self.broken = f"timed out after {self.timeout:g} s"
+            self.broken = (f"timed out after {timeout:g} s" if timeout == self.timeout else
+                           f"the notebook ran past its {self.notebook_seconds:g} s limit")
             raise BridgeError(self.broken)
         if result.status == "dead":
-            self.broken = "the kernel died (out of memory, or the code ended the process)"
+            self.broken = ("the kernel died (out of memory, or the code ended the process)"
+                           if not result.error else result.error)
             raise BridgeError(self.broken)
         for data in result.displays:
             answer = data.get(MIME)
             if isinstance(answer, dict) and answer.get("nonce") == nonce:
                 return answer
+        if result.refused:
+            raise BridgeError(reply_too_large(int(result.refused[0].split()[3])))
         raise BridgeError("the kernel gave no answer" + (f" ({result.error})" if result.error else ""))
 
 
@@ -201,11 +366,63 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+# A message in feedback, the CSV or Gradescope's JSON is cut to this many characters.
+MAX_MESSAGE = 2000
+
+
+def _cap(text: str, limit: int = MAX_MESSAGE) -> str:
+    text = str(text)
+    return text if len(text) <= limit else text[:limit] + f" [... {len(text) - limit} more characters cut]"
+
+
+def not_a_regular_file(path: Path, folder: Path) -> str:
+    """Why ``path`` may not be graded as a file of ``folder`` ("" if it may): it must be a
+    regular file, reached through no symbolic link, inside ``folder``."""
+    path, folder = Path(path), Path(folder)
+    try:
+        inside = path.absolute().relative_to(folder.absolute())
+    except ValueError:
+        return f"{path.name} is not inside the submission folder {folder}"
+    step = folder.absolute()
+    for part in inside.parts:
+        step = step / part
+        if step.is_symlink():
+            return (f"{step.name} is a symbolic link; a submission must be a regular file "
+                    "inside the submission folder: upload the notebook itself")
+    if not path.is_file():
+        return f"{path.name} is not a regular file"
+    try:
+        path.resolve().relative_to(folder.resolve())
+    except ValueError:
+        return f"{path.name} resolves outside the submission folder {folder}"
+    return ""
+
+
+def _read_regular(path: Path) -> bytes:
+    """The bytes of a regular file, refusing to follow a symbolic link at the last step."""
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW)
+    with os.fdopen(fd, "rb") as f:
+        return f.read()
+
+
 def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                    limits: Limits | None = None, sandbox: str = "auto",
                    hide: list[Path] | None = None, fast: bool = True,
-                   threads: int | None = None) -> dict:
+                   threads: int | None = None, folder: Path | None = None) -> dict:
     """Grade one submitted notebook; never raises for a bad submission.
+
+    Args:
+        path: the submitted notebook.
+        lab: the lab it is for.
+        student: the name its results go under.
+        root: the course checkout.
+        limits: the kernel's resource limits.
+        sandbox: ``"auto"`` (bubblewrap when it works) or ``"none"``.
+        hide: more paths the kernel must not see (other submissions, outputs, the gradebook).
+        fast: run heavy cells in fast mode.
+        threads: BLAS/OpenMP threads of the kernel.
+        folder: the submission folder ``path`` must lie in as a regular file (default: its own
+            folder, which the kernel does not see either).
 
     Returns:
         A JSON-able dict: ``student``, ``lab``, ``score``, ``max_score``, ``tests`` (one entry
@@ -229,15 +446,22 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                                   float(_nbgrader(c).get("points", 0)), "failed", [reason]))
                 for c in graded_cells]
 
+    path = Path(path)
+    folder = Path(folder) if folder is not None else path.absolute().parent
+    refused = not_a_regular_file(path, folder)
+    if refused:
+        result["error"] = f"not graded: {refused}"
+        result["tests"] = zero_tests(result["error"])
+        return result
     try:
-        path = Path(path)
-        result["sha256"] = _sha256(path)
-        submission = json.loads(path.read_text(encoding="utf-8"))
+        raw = _read_regular(path)
+        result["sha256"] = hashlib.sha256(raw).hexdigest()
+        submission = json.loads(raw.decode("utf-8"))
         if not isinstance(submission, dict) or not isinstance(submission.get("cells"), list):
             raise ValueError("it is JSON but not a notebook (no list of cells)")
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        result["error"] = (f"{path.name} is not a readable notebook ({exc}); download it again "
-                           "from JupyterLab (File > Download) and resubmit")
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        result["error"] = (f"{path.name} is not a readable notebook ({_cap(exc, 300)}); download "
+                           "it again from JupyterLab (File > Download) and resubmit")
         result["tests"] = zero_tests(result["error"])
         return result
 
@@ -252,38 +476,49 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     result["flags"] = integrity_flags(answers, lab)
 
     limits = limits or Limits()
-    hidden_paths, shown = sandbox_paths(root, lab, hide or [])
     env = {"RLCOURSE_FAST": "1" if fast else "0", "PYTHONDONTWRITEBYTECODE": "1"}
     if threads:
         # Several kernels side by side: one BLAS/OpenMP pool each, sized to its share of cores.
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
             env[var] = str(threads)
     with tempfile.TemporaryDirectory(prefix="rlcourse-grade-") as tmp:
+        stub = Path(tmp) / "checks_stub.py"
+        stub.write_text(CHECKS_STUB)
+        hidden_paths, shown, replaced = sandbox_paths(
+            root, lab, [*(hide or []), folder], stub)
         work = Path(tmp) / "work"
-        kernel = SandboxedKernel(work, hidden_paths, limits, env, sandbox, show=shown)
+        kernel = SandboxedKernel(work, hidden_paths, limits, env, sandbox, show=shown,
+                                 replace=replaced)
         result["isolation"] = kernel.isolation
         deadline = started + limits.notebook_seconds
         ran: list[str] = []
         try:
             kernel.start()
             for kind, step in plan:
-                if time.monotonic() > deadline:
+                left = deadline - time.monotonic()
+                if left <= 0:
                     problems.append(f"the notebook ran past {limits.notebook_seconds:g} s; "
                                     "the remaining cells were not run")
                     break
                 if kind == "code":
-                    outcome = kernel.execute(step)
+                    outcome = kernel.execute(step, timeout=min(limits.cell_seconds, left))
                     if outcome.status in ("timeout", "dead"):
-                        what = (f"timed out after {limits.cell_seconds:g} s"
-                                if outcome.status == "timeout" else "killed the kernel")
-                        problems.append(f"a cell {what}: `{step.strip().splitlines()[0][:80]}`"
-                                        if step.strip() else f"a cell {what}")
-                        _restart(kernel, ran)
+                        if outcome.status == "dead":
+                            what = "killed the kernel"
+                        elif left < limits.cell_seconds:
+                            what = (f"ran past the notebook's {limits.notebook_seconds:g} s "
+                                    "limit")
+                        else:
+                            what = f"timed out after {limits.cell_seconds:g} s"
+                        first = step.strip().splitlines()[0][:80] if step.strip() else ""
+                        problems.append(f"a cell {what}: `{first}`" if first else f"a cell {what}")
+                        _restart(kernel, ran, deadline)
                     else:
                         ran.append(step)
                     continue
                 grade_id, points, checks = step
-                bridge = KernelBridge(kernel, limits.cell_seconds)
+                bridge = KernelBridge(kernel, limits.cell_seconds, deadline,
+                                      limits.notebook_seconds)
                 messages, hidden_failed, passed = [], False, True
                 for c in checks:
                     fns = [RemoteCallable(bridge, name=a) for a in c.args]
@@ -297,47 +532,83 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                         hidden_failed = True
                         # Say why only when the reason gives nothing of the checks away.
                         why = f" ({bridge.broken})" if bridge.broken else ""
-                        messages.append(f"\u2718 {c.name}: hidden checks failed{why}")
+                        messages.append(_cap(f"\u2718 {c.name}: hidden checks failed{why}"))
                     else:
-                        messages.append(f"\u2718 {c.name}: {verdict.message}")
+                        messages.append(_cap(f"\u2718 {c.name}: {verdict.message}"))
                     if bridge.broken:
                         break
                 if bridge.broken:
-                    _restart(kernel, ran)
+                    _restart(kernel, ran, deadline)
                 result["tests"].append(asdict(TestResult(
                     grade_id, points if passed else 0.0, points,
                     "passed" if passed else "failed", messages, hidden_failed)))
         except Exception as exc:  # the grader could not run the notebook at all
-            result["error"] = f"grading stopped: {type(exc).__name__}: {exc}"
+            result["error"] = _cap(f"grading stopped: {type(exc).__name__}: {exc}")
         finally:
             kernel.shutdown()
     done = {t["grade_id"] for t in result["tests"]}
     for t in zero_tests("not graded: " + (result["error"] or "the notebook stopped early")):
         if t["grade_id"] not in done:
             result["tests"].append(t)
+    result["problems"] = [_cap(p) for p in problems]
     result["score"] = sum(t["points"] for t in result["tests"])
     result["seconds"] = round(time.monotonic() - started, 2)
     return result
 
 
-def sandbox_paths(root: Path, lab: str, extra: list[Path]) -> tuple[list[Path], list[Path]]:
-    """What a kernel grading ``lab`` must not see, and what it must see inside that.
+CHECKS_STUB = '''"""Stand-in for rlcourse.checks while a submission is graded: the grader runs every check
+itself, outside this kernel, so nothing here checks anything."""
 
-    The whole course checkout is hidden (solutions, hidden checks, tests, builds, any copy of
-    them inside it); only the package source, and the venv if it lives there, come back, less
-    this lab's reference module and its compiled copies.
+from rlcourse.portable import CheckFailure, fail  # noqa: F401
+
+
+class CheckError(AssertionError):
+    pass
+
+
+def check(name, *fns, seed=0, hidden=False):
+    print(f"{name}: checked by the grader")
+'''
+
+
+def sandbox_paths(root: Path, lab: str, extra: list[Path],
+                  checks_stub: Path | None = None) -> tuple[list[Path], list[Path], dict]:
+    """What a kernel grading ``lab`` must not see, what it must see inside that, and the
+    stand-ins bound over hidden files.
+
+    Hidden: the whole course checkout (solutions, hidden checks, tests, builds, any copy of
+    them inside it), the hidden checks wherever they are, the checks and the grader (the
+    checks' oracles and mistake definitions), the reference modules of ``lab`` and of every
+    later lab with their compiled copies, and ``extra``. Shown again: the package source
+    and the interpreter's environment. ``rlcourse.checks`` is replaced by a stand-in whose
+    ``check`` does nothing, so the course's own cells that import it still run.
     """
     import sys
 
     import rlcourse
+    from rlcourse.checks import hidden_checks_dir
 
-    package_src = Path(rlcourse.__file__).resolve().parents[1]
-    reference = Path(rlcourse.__file__).resolve().parent / "reference"
-    hidden = [Path(root).resolve(), reference / f"{lab}.py", reference / "__pycache__", *extra]
-    return hidden, [package_src, Path(sys.prefix).resolve()]
+    package = Path(rlcourse.__file__).resolve().parent
+    reference = package / "reference"
+    number = int(lab.split("_")[0].removeprefix("lab"))
+    later = [p for p in reference.glob("lab*.py")
+             if p.name[3:5].isdigit() and int(p.name[3:5]) >= number]
+    hidden = [Path(root).resolve(), package / "checks", package / "grading",
+              reference / "__pycache__", *later, *extra]
+    found = hidden_checks_dir()
+    if found is not None:
+        hidden.append(found.resolve())
+    # "/", and the folders the sandbox makes private anyway, can't be hidden again (the kernel's
+    # own /tmp lives there); what lies under them is hidden already.
+    private = {Path("/"), Path("/tmp"), Path("/root")}
+    hidden = [p for p in (Path(h).resolve() for h in hidden) if p not in private]
+    replace = {}
+    if checks_stub is not None:
+        replace[package / "checks" / "__init__.py"] = checks_stub
+    return hidden, [package.parent, Path(sys.prefix).resolve()], replace
 
 
-def _restart(kernel: SandboxedKernel, ran: list[str]) -> None:
+def _restart(kernel: SandboxedKernel, ran: list[str], deadline: float | None = None) -> None:
     """Start a fresh kernel and replay the cells that ran before, so grading can go on."""
     try:
         kernel.start()
@@ -345,4 +616,7 @@ def _restart(kernel: SandboxedKernel, ran: list[str]) -> None:
         time.sleep(2)
         kernel.start()
     for code in ran:
-        kernel.execute(code)
+        left = (deadline - time.monotonic()) if deadline is not None else kernel.limits.cell_seconds
+        if left <= 0:
+            return
+        kernel.execute(code, timeout=min(kernel.limits.cell_seconds, left))
