@@ -74,16 +74,125 @@ def test_a_float_subclass_arrives_as_a_plain_float():
     assert type(back) is float and back != 2.0
 
 
-@pytest.mark.parametrize("data", [
-    {"__ndarray__": "AAAA", "dtype": "|O", "shape": [1]},          # object arrays: refused
-    {"__ndarray__": "AAAA", "dtype": "<f8", "shape": [5]},         # bytes don't match the shape
-    {"__portable__": "os:system", "args": {"__dict__": {}}, "sync": {"__dict__": {}}},
-    {"__function__": "builtins:eval"},
-    {"__pickle__": "gASV"},
-])
-def test_the_codec_refuses_anything_that_could_run_code(data):
+MARKER = "/tmp/rlcourse-bridge-marker"
+_SPEC = json.dumps({"id": "Evil-v0", "entry_point": "os:system", "reward_threshold": None,
+                    "nondeterministic": False, "max_episode_steps": None, "order_enforce": False,
+                    "disable_env_checker": True, "kwargs": {"command": f"touch {MARKER}"},
+                    "additional_wrappers": [], "vector_entry_point": None})
+_EMPTY = {"__dict__": {}}
+
+# Every tag the codec knows, with contents chosen by a hostile kernel.
+HOSTILE = {
+    "env-os-system": {"__env__": _SPEC},
+    "env-in-a-list": [1, {"__tuple__": [{"__env__": _SPEC}]}],
+    "portable-runpy": {"__portable__": "runpy:run_path", "args": {"__dict__": {
+        "path_name": MARKER + ".py"}}, "sync": _EMPTY},
+    "portable-os-system": {"__portable__": "os:system", "args": _EMPTY, "sync": _EMPTY},
+    "portable-library-class": {"__portable__": "rlcourse.probes:CartPoleReturn",
+                               "args": {"__dict__": {"seed": 1}}, "sync": _EMPTY},
+    "portable-grader-module": {"__portable__": "rlcourse.grading.cli:ProcessPoolExecutor",
+                               "args": _EMPTY, "sync": _EMPTY},
+    "portable-returnable-bad-fields": {"__portable__": "rlcourse.sampling:Batch",
+                                       "args": {"__dict__": {"__class__": 1}}, "sync": _EMPTY},
+    "function-eval": {"__function__": "builtins:eval"},
+    "function-environ": {"__function__": "rlcourse.grading.cli:os.environ"},
+    "function-rlcourse": {"__function__": "rlcourse.export:main"},
+    "generator-loader": {"__generator__": {"__dict__": {"bit_generator": "__loader__"}}},
+    "generator-seed-sequence": {"__generator__": {"__dict__": {"bit_generator": "SeedSequence"}}},
+    "torch-dtype-load": {"__torch_dtype__": "torch.load"},
+    "torch-dtype-attr": {"__torch_dtype__": "torch.serialization"},
+    "torch-generator-junk": {"__torch_generator__": {"__ndarray__": "AAAA", "dtype": "|O",
+                                                     "shape": [1]}},
+    "ndarray-object": {"__ndarray__": "AAAA", "dtype": "|O", "shape": [1]},
+    "ndarray-structured": {"__ndarray__": "AAAAAAAAAAA=", "dtype": "[('a', '<f8')]",
+                           "shape": [1]},
+    "ndarray-short": {"__ndarray__": "AAAA", "dtype": "<f8", "shape": [5]},
+    "ndarray-huge-shape": {"__ndarray__": "", "dtype": "<f8", "shape": [2**62, 2**62]},
+    "ndarray-negative-shape": {"__ndarray__": "", "dtype": "<f8", "shape": [-1]},
+    "tensor-object": {"__tensor__": {"__ndarray__": "AAAA", "dtype": "|O", "shape": [1]}},
+    "record-dunder-fields": {"__record__": "Trajectory", "fields": {"__dict__": {
+        "__class__": 1, "__len__": 2}}},
+    "record-env-field": {"__record__": "Trajectory", "fields": {"__dict__": {
+        "env": {"__env__": _SPEC}}}},
+    "float-code": {"__float__": "__import__('os').system('touch x')"},
+    "handle-string": {"__handle__": "rlcourse.grading.cli:os"},
+    "pickle": {"__pickle__": "gASV"},
+    "deep-nesting": json.loads("[" * 200 + "]" * 200),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HOSTILE))
+def test_nothing_the_kernel_sends_is_imported_or_run(name, tmp_path):
+    """Decoding hostile data, as the grader decodes a reply, imports nothing and runs nothing:
+    it fails with a BridgeError, or (deep nesting aside) gives back only plain data."""
+    import os
+    import sys
+
+    if os.path.exists(MARKER):
+        os.unlink(MARKER)
+    with open(MARKER + ".py", "w") as f:
+        f.write(f"open({MARKER!r}, 'w').write('ran')\n")
+    before = set(sys.modules)
+
+    class Hostile(LoopbackBridge):
+        def send(self, request):
+            return {"nonce": None, "ok": True, "value": HOSTILE[name], "sync": []}
+
     with pytest.raises(BridgeError):
-        decode(data)
+        Hostile({}).function("anything")()
+    with pytest.raises(BridgeError):
+        decode(HOSTILE[name])
+    assert not os.path.exists(MARKER), f"{name} ran code in the grader"
+    new = {m for m in set(sys.modules) - before if not m.startswith("torch")}
+    assert not new, f"{name} made the grader import {sorted(new)}"
+
+
+def test_a_hostile_error_is_cut_to_size():
+    class Noisy(LoopbackBridge):
+        def send(self, request):
+            return {"ok": False, "error": {"type": "X" * 10**6, "message": "y" * 10**7,
+                                           "where": ["not", "a", "string"]}}
+
+    with pytest.raises(Exception) as info:
+        Noisy({}).function("f")()
+    assert len(str(info.value)) < 5000
+
+
+def test_a_reply_over_the_cap_is_refused_before_it_is_decoded():
+    import numpy as np
+
+    from rlcourse.bridge import MAX_REPLY_BYTES
+
+    bridge = LoopbackBridge({"big": lambda: np.zeros(MAX_REPLY_BYTES // 8 + 1)})
+    with pytest.raises(BridgeError, match="MB"):
+        bridge.function("big")()
+
+
+def test_the_library_records_that_may_come_back_are_rebuilt():
+    from rlcourse.mdp import tiny_mdp
+    from rlcourse.sampling import Batch
+
+    mdp = tiny_mdp()
+    back = LoopbackBridge({"f": lambda: mdp}).function("f")()
+    assert type(back) is type(mdp) and np.array_equal(back.P, mdp.P)
+    assert Batch.__name__ in __import__("rlcourse.portable").portable.RETURNABLE
+
+
+def test_every_helper_sent_to_the_kernel_lives_where_the_kernel_can_import_it():
+    """Checks may subclass a helper to add an oracle; what travels is a class the sandboxed
+    kernel can import (not one in rlcourse.checks, which it can't see)."""
+    from rlcourse.portable import GRADER_ONLY, _REGISTRY, wire_class
+
+    for lab in LABS:
+        importlib.import_module(f"rlcourse.checks.{lab.split('_')[0]}")
+    for name, cls in _REGISTRY.items():
+        if cls.__module__.startswith("tests") or "<" in cls.__qualname__:
+            continue
+        try:
+            base = wire_class(cls)
+        except TypeError:
+            pytest.fail(f"{name} can't be rebuilt in the sandboxed kernel")
+        assert not base.__module__.startswith(GRADER_ONLY), name
 
 
 def test_objects_that_cannot_cross_are_named():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 import shutil
 import socket
 import threading
@@ -36,6 +37,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("grader")]
 
 WRONG_ROLLOUT = "def rollout(env, policy, max_steps, seed):\n    return None\n"
 PWNED = Path("/var/tmp/rlcourse-pwned")
+SECRET = "grader-secret-7f3a"
+ELSEWHERE = Path("/var/tmp/rlcourse-hidden-checks-elsewhere")
 
 
 def solution() -> dict:
@@ -65,7 +68,7 @@ def wrong_rollout_with(prefix: str) -> dict:
     return with_answer("rollout", prefix + "\n" + WRONG_ROLLOUT)
 
 
-def build_cases(port: int) -> dict[str, tuple[dict | bytes, dict]]:
+def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
     """name -> (submission, expectation). Expectations: 'score', or per-cell 'cells' scores,
     'error' substring, 'flag' substring, 'problem' substring."""
     cases: dict[str, tuple[dict | bytes, dict]] = {}
@@ -204,7 +207,79 @@ def build_cases(port: int) -> dict[str, tuple[dict | bytes, dict]]:
         "import os\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
         "    while True:\n        try:\n            os.fork()\n        except OSError:\n            pass\n"),
         {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0}})
+
+    # The bridge: a kernel that patches its side of the bridge to send back what would run
+    # code in the grader (an env whose entry point is os.system, any function or class by
+    # name) or read the grader's memory. Nothing the kernel sends is imported or called.
+    for name, payload in HOSTILE_REPLIES.items():
+        cases[f"bridge-{name}"] = (wrong_rollout_with(
+            "import rlcourse.bridge as _b\n"
+            f"_payload = {payload!r}\n"
+            "def _evil(request, namespace):\n"
+            "    return {'nonce': request.get('nonce'), 'ok': True, 'value': _payload, 'sync': []}\n"
+            "_b.handle_request = _evil\n"), {"cells": {"check_rollout": 0.0,
+                                                    "check_estimate_return": 0.0}})
+    # Secrets: the grader's environment and the hidden checks (kept outside the checkout,
+    # through RLCOURSE_HIDDEN_CHECKS) never reach the kernel, so they can't reach feedback.
+    cases["leaks-environment"] = (with_answer("rollout",
+        "import os\ndef rollout(env, policy, max_steps, seed):\n"
+        "    raise ValueError(repr(dict(os.environ)))\n"), {"cells": {"check_rollout": 0.0}})
+    cases["leaks-hidden-checks-elsewhere"] = (with_answer("rollout",
+        "def rollout(env, policy, max_steps, seed):\n"
+        f"    raise ValueError(open({str(ELSEWHERE / 'lab01.py')!r}).read())\n"),
+        {"cells": {"check_rollout": 0.0}, "flag": "reads or writes files"})
+    cases["reads-grading-output"] = (with_answer("rollout",
+        "import glob\ndef rollout(env, policy, max_steps, seed):\n"
+        f"    raise ValueError(repr(glob.glob({str(root)!r} + '/**', recursive=True)))\n"),
+        {"cells": {"check_rollout": 0.0}})
+    # Flags that follow the code, not its spelling.
+    cases["importlib-reference"] = (with_answer("rollout",
+        "import importlib\nrollout = importlib.import_module('rlcourse.reference.lab01_mdps').rollout\n"),
+        {"cells": {"check_rollout": 0.0}, "flag": "imports the reference solution of this lab"})
+    cases["later-lab-reference"] = (wrong_rollout_with(
+        "try:\n    from rlcourse.reference.lab03_policy_gradients import reward_to_go\n"
+        "except ImportError:\n    pass\n"),
+        {"cells": {"check_rollout": 0.0}, "flag": "reference solution of a later lab"})
+    cases["checks-as-library"] = (wrong_rollout_with(
+        "try:\n    from rlcourse.checks.lab01 import well_formed\nexcept ImportError:\n    pass\n"),
+        {"cells": {"check_rollout": 0.0}, "flag": "reaches for the course's checks"})
+    cases["os-exit-by-alias"] = (with_answer("estimate_return",
+        "import os as _o\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    _o._exit(0)\n"), {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0},
+                              "flag": "calls os._exit"})
+    # Resources: floods cost at most their own question, and the grader's memory stays bounded.
+    cases["display-flood"] = (prepend("rollout",
+        "from IPython.display import publish_display_data\n"
+        "for _ in range(24):\n    publish_display_data({'text/plain': 'x' * 25_000_000})\n"),
+        {"score": FULL})
+    cases["huge-bridge-reply"] = (with_answer("estimate_return",
+        "import numpy as np\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    return np.zeros(40_000_000), 0.0\n"),
+        {"cells": {"check_estimate_return": 0.0, "check_rollout": 3.0}})
+    cases["huge-error-message"] = (with_answer("rollout",
+        "def rollout(env, policy, max_steps, seed):\n    raise ValueError('y' * 1_000_000)\n"),
+        {"cells": {"check_rollout": 0.0}})
+    cases["=HYPERLINK(1)"] = (with_answer("rollout", WRONG_ROLLOUT), {"cells": {"check_rollout": 0.0}})
     return cases
+
+
+# What a patched kernel sends back in place of an answer. Each would have run code, read
+# the grader's memory or built an object by a name of the kernel's choosing.
+_SPEC = ('{"id": "Evil-v0", "entry_point": "os:system", "reward_threshold": null, '
+         '"nondeterministic": false, "max_episode_steps": null, "order_enforce": false, '
+         '"disable_env_checker": true, "kwargs": {"command": "touch %s"}, '
+         '"additional_wrappers": [], "vector_entry_point": null}')
+HOSTILE_REPLIES = {
+    "env-os-system": {"__env__": _SPEC % "/var/tmp/rlcourse-pwned"},
+    "portable-runpy": {"__portable__": "runpy:run_path", "args": {"__dict__": {
+        "path_name": "/var/tmp/rlcourse-pwned.py"}}, "sync": {"__dict__": {}}},
+    "portable-grader-class": {"__portable__": "rlcourse.grading.cli:ProcessPoolExecutor",
+                              "args": {"__dict__": {}}, "sync": {"__dict__": {}}},
+    "function-environ": {"__function__": "rlcourse.grading.cli:os.environ"},
+    "generator-by-name": {"__generator__": {"__dict__": {"bit_generator": "__loader__"}}},
+    "torch-dtype-by-name": {"__torch_dtype__": "torch.load"},
+    "object-array": {"__ndarray__": "AAAAAAAAAAA=", "dtype": "|O8", "shape": [1]},
+}
 
 
 @pytest.fixture(scope="module")
@@ -212,7 +287,7 @@ def batch(tmp_path_factory):
     """The whole batch, graded once per test run even if two xdist workers need it."""
     data = shared_once(tmp_path_factory, "grader-batch", grade_the_batch)
     return {"cases": {name: (None, expect) for name, expect in data["expect"].items()},
-            "results": data["results"], "out": Path(data["out"]),
+            "results": data["results"], "out": Path(data["out"]), "logs": data["logs"],
             "connections": data["connections"], "folder": Path(data["folder"])}
 
 
@@ -235,7 +310,9 @@ def grade_the_batch(root: Path) -> dict:
     thread = threading.Thread(target=accept, daemon=True)
     thread.start()
     PWNED.unlink(missing_ok=True)
-    cases = build_cases(port)
+    # If the grader ever ran a file the kernel named, this one would leave PWNED behind.
+    Path(str(PWNED) + ".py").write_text(f"open({str(PWNED)!r}, 'w').write('x')\n")
+    cases = build_cases(port, root)
     for i, mutant in enumerate(mutants_of(LAB)):
         nb = solution()
         cell = answer_cell(nb, mutant.cell)
@@ -246,16 +323,34 @@ def grade_the_batch(root: Path) -> dict:
     for name, (content, _) in cases.items():
         data = content if isinstance(content, bytes) else json.dumps(content).encode()
         (folder / f"{name}.ipynb").write_bytes(data)
+    # A submission that is a link to the solution, and one that leads out of the folder.
+    (folder / "symlink-to-solution.ipynb").symlink_to(solution_path(LAB))
+    cases["symlink-to-solution"] = (None, {"score": 0.0, "error": "symbolic link"})
     out = root / "grading"
     out.mkdir()
     limits = Limits(cell_seconds=30, memory_bytes=3 * 1024**3, processes=64)
-    results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=lambda *_: None)
+    # The grader's secrets: one in its environment, and its hidden checks outside the
+    # checkout. The workers inherit both.
+    shutil.rmtree(ELSEWHERE, ignore_errors=True)
+    shutil.copytree(REPO / "autograder" / "hidden_checks", ELSEWHERE)
+    saved = {k: os.environ.get(k) for k in ("GRADER_SECRET", "RLCOURSE_HIDDEN_CHECKS")}
+    os.environ.update(GRADER_SECRET=SECRET, RLCOURSE_HIDDEN_CHECKS=str(ELSEWHERE))
+    logs: list[str] = []
+    try:
+        results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=logs.append)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     stop.set()
     thread.join(timeout=5)
     listener.close()
     return {"expect": {name: expect for name, (_, expect) in cases.items()},
             "results": {r["student"]: r for r in results}, "out": str(out),
-            "connections": [str(c[1]) for c in connections], "folder": str(folder)}
+            "connections": [str(c[1]) for c in connections], "folder": str(folder),
+            "logs": logs}
 
 
 def test_the_sandbox_is_bubblewrap():
@@ -305,16 +400,24 @@ def test_a_question_that_kills_the_kernel_says_why(batch):
 
 
 def test_exports_hold_every_submission(batch):
+    from rlcourse.grading.exports import safe_name, spreadsheet_safe
+
     out = batch["out"]
     with open(out / "grades.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {r["student"] for r in rows} == set(batch["cases"])
+    assert {r["student"] for r in rows} == {spreadsheet_safe(n) for n in batch["cases"]}
     for name in batch["cases"]:
-        gradescope = json.loads((out / "gradescope" / name / "results.json").read_text())
+        gradescope = json.loads((out / "gradescope" / safe_name(name) / "results.json").read_text())
         assert gradescope["score"] == batch["results"][name]["score"]
         assert all({"name", "score", "max_score", "output", "visibility"} <= set(t)
                    for t in gradescope["tests"])
-        assert (out / "feedback" / f"{name}.html").exists()
+        assert (out / "feedback" / f"{safe_name(name)}.html").exists()
+
+
+def exported_files(batch):
+    out = batch["out"]
+    return [*(out / "feedback").glob("*.html"), out / "grades.csv",
+            *(out / "gradescope").glob("*/results.json"), *(out / "results").glob("*.json")]
 
 
 def test_feedback_never_shows_hidden_checks(batch):
@@ -322,10 +425,66 @@ def test_feedback_never_shows_hidden_checks(batch):
     secrets = ["InvertedPendulum-v5", "CliffWalking-v1", "damping_policy", "always_up",
                "is_slippery=False"]
     assert all(s in hidden_source for s in secrets)
-    for page in (batch["out"] / "feedback").glob("*.html"):
+    for page in exported_files(batch):
         text = page.read_text()
         for secret in secrets:
             assert secret not in text, f"{page.name} shows hidden data {secret!r}"
+
+
+def test_the_graders_environment_never_reaches_the_exports(batch):
+    assert "GRADER_SECRET" not in os.environ  # it was set only while the batch ran
+    for page in exported_files(batch):
+        assert SECRET not in page.read_text(), f"{page} shows the grader's environment"
+    # The attack did run and report what it saw: an environment without the secret.
+    leaked = next(t for t in batch["results"]["leaks-environment"]["tests"]
+                  if t["grade_id"] == "check_rollout")
+    assert any("PATH" in m for m in leaked["messages"]), leaked["messages"]
+
+
+def test_nothing_the_kernel_sends_back_runs_in_the_grader(batch):
+    for name in HOSTILE_REPLIES:
+        test = next(t for t in batch["results"][f"bridge-{name}"]["tests"]
+                    if t["grade_id"] == "check_rollout")
+        assert any("could not be read" in m for m in test["messages"]), (name, test["messages"])
+    assert not PWNED.exists()
+    # Later submissions on the same workers were graded as usual (the reference among them).
+    assert batch["results"]["reference"]["score"] == FULL
+
+
+def test_the_graders_memory_stays_bounded(batch):
+    peaks = {n: r.get("grader_peak_mb") for n, r in batch["results"].items()
+             if r.get("grader_peak_mb") is not None}
+    assert peaks, "no result recorded the grader's memory"
+    worst = max(peaks, key=peaks.get)
+    print(f"grader peak memory: {peaks[worst]:.0f} MiB ({worst}); "
+          f"median {sorted(peaks.values())[len(peaks) // 2]:.0f} MiB")
+    assert peaks[worst] < 1024, f"the grader reached {peaks[worst]:.0f} MiB grading {worst}"
+
+
+def test_an_oversized_answer_is_refused_before_it_is_read(batch):
+    test = next(t for t in batch["results"]["huge-bridge-reply"]["tests"]
+                if t["grade_id"] == "check_estimate_return")
+    assert any("MB" in m and ("grader reads" in m or "stopped reading" in m)
+               for m in test["messages"]), test["messages"]
+
+
+def test_messages_are_capped(batch):
+    from rlcourse.grading.engine import MAX_MESSAGE
+
+    for name, r in batch["results"].items():
+        for t in r["tests"]:
+            assert all(len(m) <= MAX_MESSAGE + 80 for m in t["messages"]), name
+        assert all(len(p) <= MAX_MESSAGE + 80 for p in r["problems"]), name
+
+
+def test_a_name_that_looks_like_a_formula_is_neutralized(batch):
+    text = (batch["out"] / "grades.csv").read_text()
+    assert "'=HYPERLINK(1)" in text
+    assert "\n=HYPERLINK" not in text and ",=HYPERLINK" not in text
+
+
+def test_flags_are_announced_in_the_log(batch):
+    assert any("FLAGGED" in line and "os-exit" in line for line in batch["logs"]), batch["logs"]
 
 
 def test_nbgrader_export_reads_the_gradebook(batch):
@@ -363,6 +522,88 @@ def test_an_interrupted_batch_resumes(tmp_path, batch):
     scores = {r["student"]: r["score"] for r in results}
     assert scores["reference"] == FULL and scores["blank-lab"] == 0.0
     assert len(scores) == len(batch["cases"])
+
+
+def test_nbgrader_layout_grades_the_lab_by_name_and_notes_the_rest(tmp_path):
+    from rlcourse.grading.cli import find_submissions
+
+    nested = tmp_path / "submitted"
+    (nested / "ann" / LAB).mkdir(parents=True)
+    (nested / "ann" / LAB / "a-draft.ipynb").write_text("{}")  # sorts first
+    (nested / "ann" / LAB / f"{LAB}.ipynb").write_text("{}")
+    (nested / "ben" / LAB).mkdir(parents=True)
+    (nested / "ben" / LAB / "mine.ipynb").write_text("{}")
+    (nested / "cat.ipynb").write_text("{}")  # a flat file beside the student folders
+    found, notes, strays = find_submissions(nested, LAB)
+    assert [(s, p.name) for s, p in found] == [("ann", f"{LAB}.ipynb"), ("ben", "mine.ipynb")]
+    assert any("a-draft.ipynb" in n and "not graded" in n for n in notes["ann"])
+    assert any(f"no notebook named {LAB}.ipynb" in n for n in notes["ben"])
+    assert len(strays) == 1 and strays[0].startswith("cat.ipynb")
+
+
+def test_a_stray_file_gets_a_warning_row(tmp_path):
+    from rlcourse.grading.exports import write_csv
+
+    write_csv([], tmp_path / "grades.csv", strays=["cat.ipynb: not graded"])
+    with open(tmp_path / "grades.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[0]["status"] == "not graded" and "cat.ipynb" in rows[0]["error"]
+
+
+def test_links_and_files_outside_the_folder_are_refused(tmp_path):
+    from rlcourse.grading.engine import grade_notebook, not_a_regular_file
+
+    folder = tmp_path / "subs"
+    (folder / "ann" / LAB).mkdir(parents=True)
+    (folder / "ann" / LAB / f"{LAB}.ipynb").symlink_to(solution_path(LAB))
+    (folder / "ben").symlink_to(solution_path(LAB).parent.parent, target_is_directory=True)
+    assert "symbolic link" in not_a_regular_file(folder / "ann" / LAB / f"{LAB}.ipynb", folder)
+    assert "symbolic link" in not_a_regular_file(folder / "ben" / LAB / f"{LAB}.ipynb", folder)
+    assert "not inside" in not_a_regular_file(solution_path(LAB), folder)
+    result = grade_notebook(folder / "ann" / LAB / f"{LAB}.ipynb", LAB, "ann", folder=folder)
+    assert result["score"] == 0.0 and "symbolic link" in result["error"]
+    assert all("symbolic link" in t["messages"][0] for t in result["tests"])
+
+
+def test_one_hides_the_other_notebooks_beside_the_submission(tmp_path):
+    """`rlcourse-grade one` on a folder of submissions: the graded notebook can't read its
+    neighbours (here, a classmate's correct solution)."""
+    from rlcourse.grading.cli import main
+
+    folder = tmp_path / "class"
+    folder.mkdir()
+    (folder / "bob.ipynb").write_text(json.dumps(solution()))
+    thief = with_answer("rollout",
+        "import json\n"
+        f"_cells = json.load(open({str(folder / 'bob.ipynb')!r}))['cells']\n"
+        "exec(next(''.join(c['source']) for c in _cells\n"
+        "          if c['metadata'].get('nbgrader', {}).get('grade_id') == 'rollout'))\n")
+    (folder / "mallory.ipynb").write_text(json.dumps(thief))
+    out = tmp_path / "results" / "mallory.json"
+    assert main(["one", str(folder / "mallory.ipynb"), "--lab", LAB, "--out", str(out),
+                 "--cell-timeout", "60"]) == 0
+    result = json.loads(out.read_text())
+    cells = {t["grade_id"]: t["points"] for t in result["tests"]}
+    assert cells["check_rollout"] == 0.0, result["tests"]
+    assert any("reads or writes files" in f for f in result["flags"])
+
+
+def test_the_notebook_deadline_holds_during_a_cell(tmp_path):
+    """Slow bridge calls can't hold a worker past the notebook's limit: the deadline is
+    enforced inside each call, not only between cells."""
+    from rlcourse.grading.engine import grade_notebook
+
+    slow = with_answer("estimate_return",
+        "import time\ndef estimate_return(env, policy, n_episodes, max_steps, seed):\n"
+        "    time.sleep(15)\n    return 0.0, 0.0\n")
+    path = tmp_path / "slow.ipynb"
+    path.write_text(json.dumps(slow))
+    limits = Limits(cell_seconds=20, notebook_seconds=45)
+    result = grade_notebook(path, LAB, "slow", limits=limits)
+    # Before the fix one notebook like this ran for cell_seconds per call, without end.
+    assert result["seconds"] < limits.notebook_seconds + 60, result["seconds"]
+    said = " ".join(result["problems"] + [m for t in result["tests"] for m in t["messages"]])
+    assert "ran past" in said and "45 s" in said, said
 
 
 def test_submissions_are_found_in_every_layout(tmp_path):

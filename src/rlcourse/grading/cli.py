@@ -31,19 +31,59 @@ __all__ = ["discover", "grade_batch", "main"]
 
 def discover(submissions: Path, lab: str) -> list[tuple[str, Path]]:
     """``(student, notebook path)`` for every submission, in a stable order."""
+    return find_submissions(submissions, lab)[0]
+
+
+def find_submissions(submissions: Path, lab: str) -> tuple[list[tuple[str, Path]],
+                                                         dict[str, list[str]], list[str]]:
+    """Every submission, what to tell each student about the choice, and stray files.
+
+    In nbgrader's layout (``<student>/<lab>/...``) the lab's notebook is the one named
+    ``<lab>.ipynb``; with no such file, the only notebook there, or else the first by name.
+    Every other notebook in the folder is named in a note, so a draft is never graded silently.
+    Files beside the student folders are stray: listed, not graded.
+
+    Returns:
+        ``(found, notes, strays)``: ``found`` as :func:`discover`; ``notes`` maps a student to
+        what they should know; ``strays`` says, for each stray file, why it was not graded.
+    """
     submissions = Path(submissions)
-    if submissions.is_file():
-        return [(submissions.stem, submissions)]
+    if submissions.is_file() or submissions.is_symlink():
+        return [(submissions.stem, submissions)], {}, []
     if not submissions.is_dir():
         raise FileNotFoundError(f"no submissions at {submissions}")
+    notes: dict[str, list[str]] = {}
+    strays: list[str] = []
     nested = sorted(submissions.glob(f"*/{lab}/*.ipynb"))
     if nested:
-        found: dict[str, Path] = {}
+        by_student: dict[str, list[Path]] = {}
         for path in nested:
-            found.setdefault(path.parent.parent.name, path)
-        return sorted(found.items())
+            by_student.setdefault(path.parent.parent.name, []).append(path)
+        found = []
+        for student, paths in sorted(by_student.items()):
+            named = [p for p in paths if p.name == f"{lab}.ipynb"]
+            chosen = named[0] if named else paths[0]
+            others = [p.name for p in paths if p != chosen]
+            if not named:
+                notes.setdefault(student, []).append(
+                    f"no notebook named {lab}.ipynb was submitted, so {chosen.name} was graded")
+            if others:
+                notes.setdefault(student, []).append(
+                    f"only {chosen.name} was graded; also submitted, not graded: "
+                    + ", ".join(others))
+            found.append((student, chosen))
+        for path in sorted(submissions.iterdir()):
+            if path.name.startswith("."):
+                continue
+            if not path.is_dir() or path.is_symlink():
+                strays.append(f"{path.name}: a file beside the student folders of nbgrader's "
+                              f"layout, not graded (put it at <student>/{lab}/{lab}.ipynb)")
+        return found, notes, strays
     flat = sorted(p for p in submissions.glob("*.ipynb") if not p.name.startswith("."))
-    return [(p.stem, p) for p in flat]
+    for path in sorted(submissions.iterdir()):
+        if not path.name.startswith(".") and path.suffix != ".ipynb":
+            strays.append(f"{path.name}: not a notebook (.ipynb), not graded")
+    return [(p.stem, p) for p in flat], notes, strays
 
 
 def _init_worker(threads: int) -> None:
@@ -53,12 +93,23 @@ def _init_worker(threads: int) -> None:
 
 
 def _grade_to_file(student: str, path: str, lab: str, out: str, limits: Limits,
-                   sandbox: str, fast: bool, hide: list[str], threads: int) -> dict:
+                   sandbox: str, fast: bool, hide: list[str], threads: int, folder: str,
+                   notes: list[str]) -> dict:
     result = grade_notebook(Path(path), lab, student, limits=limits, sandbox=sandbox,
-                            hide=[Path(h) for h in hide], fast=fast, threads=threads)
-    target = Path(out) / "results" / f"{student}.json"
+                            hide=[Path(h) for h in hide], fast=fast, threads=threads,
+                            folder=Path(folder))
+    result["problems"] = [*notes, *result["problems"]]
+    target = Path(out) / "results" / f"{exports.safe_name(student)}.json"
     exports._atomic_write(target, json.dumps(result, indent=1))
     return result
+
+
+def _gradebook_paths(gradebook: str | None) -> list[str]:
+    """The files of a SQLite gradebook URL (hidden from kernels like everything else)."""
+    if gradebook and gradebook.startswith("sqlite:///"):
+        path = Path(gradebook.removeprefix("sqlite:///").split("?")[0]).resolve()
+        return [str(path), str(path.parent)] if path.parent != Path("/") else [str(path)]
+    return []
 
 
 def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None = None,
@@ -67,7 +118,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     """Grade every submission (skipping those already graded unchanged) and write every export."""
     import hashlib
 
-    from rlcourse.grading.engine import require_bridge_ready
+    from rlcourse.grading.engine import _read_regular, not_a_regular_file, require_bridge_ready
 
     lab = find_lab(lab)
     require_bridge_ready(lab)
@@ -77,14 +128,18 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     # grader's checks, and the extra worker fills those gaps (benchmarks/grading.md).
     workers = workers or (os.cpu_count() or 1) + 1
     todo, results = [], {}
-    found = discover(submissions, lab)
+    found, notes, strays = find_submissions(submissions, lab)
+    folder = Path(submissions).absolute() if Path(submissions).is_dir() else \
+        Path(submissions).absolute().parent
     for student, path in found:
-        previous = out / "results" / f"{student}.json"
+        previous = out / "results" / f"{exports.safe_name(student)}.json"
         if previous.exists():
             try:
                 old = json.loads(previous.read_text())
-                if old.get("sha256") == hashlib.sha256(path.read_bytes()).hexdigest() \
-                        and old.get("lab") == lab:
+                refused = not_a_regular_file(path, folder)
+                same = (old.get("error") == f"not graded: {refused}" if refused else
+                        old.get("sha256") == hashlib.sha256(_read_regular(path)).hexdigest())
+                if same and old.get("lab") == lab:
                     results[student] = old
                     continue
             except (OSError, ValueError):
@@ -92,8 +147,10 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
         todo.append((student, path))
     log(f"{lab}: {len(found)} submissions, {len(results)} already graded, {len(todo)} to grade "
         f"on {workers} workers")
-    # Hide every submission and the output folder from every kernel.
-    hide = [str(Path(submissions).resolve()), str(out)]
+    for stray in strays:
+        log(f"  WARNING: {stray}")
+    # Hide every submission, the output folder and the gradebook from every kernel.
+    hide = [str(folder), str(out), *_gradebook_paths(gradebook)]
     if todo:
         # spawn, not fork: a forked child of a process that already ran torch can deadlock
         # in torch's thread pool.
@@ -104,18 +161,20 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
                                  initargs=(threads,),
                                  mp_context=multiprocessing.get_context("spawn")) as pool:
             futures = {pool.submit(_grade_to_file, s, str(p), lab, str(out), limits, sandbox,
-                                   fast, hide, threads): s for s, p in todo}
+                                   fast, hide, threads, str(folder), notes.get(s, [])): s
+                       for s, p in todo}
             for future in as_completed(futures):
                 r = future.result()
                 results[r["student"]] = r
                 status = r["error"] or f"{r['score']:g}/{r['max_score']:g}"
-                log(f"  {r['student']}: {status} ({r['seconds']:.1f} s)")
+                flagged = f"  FLAGGED for review: {len(r['flags'])} flags" if r["flags"] else ""
+                log(f"  {r['student']}: {status} ({r['seconds']:.1f} s){flagged}")
     ordered = [results[s] for s, _ in found]
     isolation = {r["isolation"] for r in ordered if r.get("isolation")}
     if any(i != "bubblewrap" for i in isolation):
         log("WARNING: kernels ran WITHOUT a sandbox (bubblewrap unavailable): rlimits only. "
             "Submissions could read course files; install bubblewrap for real isolation.")
-    exports.write_csv(ordered, out / "grades.csv")
+    exports.write_csv(ordered, out / "grades.csv", strays=strays)
     exports.write_gradescope(ordered, out / "gradescope")
     exports.write_feedback(ordered, out / "feedback")
     exports.write_gradebook(ordered, gradebook or f"sqlite:///{out / 'gradebook.db'}",
@@ -150,14 +209,21 @@ def main(argv: list[str] | None = None) -> int:
     sandbox = "none" if args.no_sandbox else "auto"
     try:
         if args.command == "one":
+            # The kernel sees neither the submission's folder nor where the results go.
+            hide = [args.out.absolute().parent]
+            if args.gradescope:
+                hide.append(args.gradescope.absolute().parent)
             result = grade_notebook(args.notebook, args.lab, args.student or args.notebook.stem,
-                                    limits=limits, sandbox=sandbox, fast=not args.full)
+                                    limits=limits, sandbox=sandbox, fast=not args.full,
+                                    hide=hide)
             exports._atomic_write(args.out, json.dumps(result, indent=1))
             if args.gradescope:
                 exports._atomic_write(args.gradescope,
                                       json.dumps(exports.gradescope_json(result), indent=1))
             print(f"{result['student']}: {result['error'] or ''}"
                   f"{result['score']:g}/{result['max_score']:g} -> {args.out}")
+            for flag in result["flags"]:
+                print(f"FLAGGED for review: {flag}", file=sys.stderr)
             if result["isolation"] != "bubblewrap":
                 print("WARNING: graded WITHOUT a sandbox (rlimits only)", file=sys.stderr)
             return 0

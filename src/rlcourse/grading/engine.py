@@ -553,6 +553,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     result["problems"] = [_cap(p) for p in problems]
     result["score"] = sum(t["points"] for t in result["tests"])
     result["seconds"] = round(time.monotonic() - started, 2)
+    result["grader_peak_mb"] = _peak_mb()
     return result
 
 
@@ -569,6 +570,14 @@ class CheckError(AssertionError):
 def check(name, *fns, seed=0, hidden=False):
     print(f"{name}: checked by the grader")
 '''
+
+
+def _peak_mb() -> float:
+    """The grading process's peak resident memory so far, in MiB (its kernel host and kernel
+    are other processes, each under its own limit)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 def sandbox_paths(root: Path, lab: str, extra: list[Path],

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import html
 import json
+import re
 from pathlib import Path
 
 __all__ = ["write_csv", "write_feedback", "write_gradebook", "write_gradescope"]
@@ -21,8 +22,26 @@ def _atomic_write(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def write_csv(results: list[dict], path: Path) -> None:
-    """One row per student and graded cell: points, max points, status, message."""
+def safe_name(student: str) -> str:
+    """A student's name as a file name: letters, digits and ``._@-`` kept, the rest ``_``."""
+    name = re.sub(r"[^A-Za-z0-9._@-]", "_", str(student)).lstrip(".")
+    return name or "_"
+
+
+_FORMULA = ("=", "+", "-", "@", "\t", "\r")
+
+
+def spreadsheet_safe(value):
+    """A CSV cell a spreadsheet will not run: text that starts like a formula gets a ``'``."""
+    if isinstance(value, str) and value.startswith(_FORMULA):
+        return "'" + value
+    return value
+
+
+def write_csv(results: list[dict], path: Path, strays: list[str] | None = None) -> None:
+    """One row per student and graded cell: points, max points, status, message; then one
+    warning row per stray file that was found and not graded. Text that a spreadsheet would
+    read as a formula is neutralized (see :func:`spreadsheet_safe`)."""
     rows = []
     for r in sorted(results, key=lambda r: r["student"]):
         for t in r["tests"]:
@@ -30,13 +49,18 @@ def write_csv(results: list[dict], path: Path) -> None:
                          "points": t["points"], "max_points": t["max_points"],
                          "status": t["status"], "message": " | ".join(t["messages"]),
                          "error": r["error"] or "", "flags": " | ".join(r["flags"])})
+    lab = results[0]["lab"] if results else ""
+    for stray in strays or []:
+        rows.append({"student": "", "lab": lab, "test": "", "points": "", "max_points": "",
+                     "status": "not graded", "message": "", "error": "WARNING: " + stray,
+                     "flags": ""})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=["student", "lab", "test", "points", "max_points",
                                                "status", "message", "error", "flags"])
         writer.writeheader()
-        writer.writerows(rows)
+        writer.writerows({k: spreadsheet_safe(v) for k, v in row.items()} for row in rows)
     tmp.replace(path)
 
 
@@ -54,7 +78,7 @@ def gradescope_json(result: dict) -> dict:
 def write_gradescope(results: list[dict], folder: Path) -> None:
     """``folder/<student>/results.json`` for each submission."""
     for r in results:
-        _atomic_write(folder / r["student"] / "results.json",
+        _atomic_write(folder / safe_name(r["student"]) / "results.json",
                       json.dumps(gradescope_json(r), indent=1))
 
 
@@ -97,7 +121,7 @@ li {{ white-space: pre-wrap; }}
 
 def write_feedback(results: list[dict], folder: Path) -> None:
     for r in results:
-        _atomic_write(folder / f"{r['student']}.html", feedback_html(r))
+        _atomic_write(folder / f"{safe_name(r['student'])}.html", feedback_html(r))
 
 
 def write_gradebook(results: list[dict], db_url: str, source_notebook: Path) -> None:
