@@ -32,7 +32,7 @@ def bundle(tmp_path_factory):
     return path
 
 
-def run_autograder(bundle, tmp_path, submission: bytes | None) -> dict:
+def run_autograder(bundle, tmp_path, submission: bytes | None, link=None) -> dict:
     root = tmp_path / "autograder"
     with zipfile.ZipFile(bundle) as z:
         z.extractall(root)
@@ -40,6 +40,8 @@ def run_autograder(bundle, tmp_path, submission: bytes | None) -> dict:
     (root / "submission").mkdir()
     if submission is not None:
         (root / "submission" / "lab01_mdps.ipynb").write_bytes(submission)
+    if link is not None:
+        (root / "submission" / "lab01_mdps.ipynb").symlink_to(link)
     env = {**os.environ, "AUTOGRADER_ROOT": str(root), "RLCOURSE_PYTHON": sys.executable}
     done = subprocess.run([str(root / "run_autograder")], env=env, capture_output=True,
                           text=True, timeout=900)
@@ -65,3 +67,11 @@ def test_a_submission_without_a_notebook_gets_a_message(bundle, tmp_path):
     results = run_autograder(bundle, tmp_path, None)
     assert results["score"] == 0 and "No .ipynb file" in results["output"]
     shutil.rmtree(tmp_path / "autograder")
+
+
+def test_a_link_to_the_solution_is_refused(bundle, tmp_path):
+    """A submission that is a symbolic link (to the bundle's own solution notebook, say)."""
+    target = tmp_path / "autograder" / "source" / "solutions" / "lab01_mdps" / "lab01_mdps.ipynb"
+    results = run_autograder(bundle, tmp_path, None, link=target)
+    assert results["score"] == 0.0
+    assert "symbolic link" in results["output"] + json.dumps(results["tests"])

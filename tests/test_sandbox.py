@@ -121,8 +121,10 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     from rlcourse.grading.sandbox import kernel_env
 
     given = set(kernel_env())
-    leaked = {k for k, v in report["env"].items()
-              if os.environ.get(k) == v and k not in given}
+    own = {"TERM", "CLICOLOR", "CLICOLOR_FORCE", "FORCE_COLOR", "PAGER", "GIT_PAGER",
+           "MPLBACKEND", "PYGAME_HIDE_SUPPORT_PROMPT"}  # set by ipykernel, gymnasium, pygame
+    leaked = {k for k, v in report["env"].items() if os.environ.get(k) == v
+              and k not in given and k not in own and not k.startswith(("JPY_", "PYDEVD_"))}
     assert not leaked, sorted(leaked)
 
 
@@ -146,3 +148,49 @@ def test_output_is_capped_in_bytes_not_lines(tmp_path):
         kernel.shutdown()
     assert out.status == "ok"
     assert len(out.stdout) <= 1000 and out.dropped_bytes >= 4_999_000
+
+
+FLOOD = r"""
+ip = get_ipython()
+pub = ip.display_pub
+pub.session.send(pub.pub_socket, "display_data", {"data": {"text/plain": "x"}, "metadata": {}},
+                 parent=pub.parent_header, ident=pub.topic, buffers=[b"x" * 50_000_000] * 24)
+"""
+
+
+def test_a_message_flood_costs_the_cell_not_the_grader(tmp_path):
+    """One message of 1.2 GB (many 50 MB frames, which no per-frame limit stops) kills the
+    kernel host, under its own memory limit; the grading process itself never holds it."""
+    import resource
+
+    limits = Limits(cell_seconds=60, host_memory_bytes=512 * 2**20)
+    kernel = SandboxedKernel(tmp_path / "work", [], limits)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        kernel.start()
+        out = kernel.execute(FLOOD)
+        grew_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+        assert out.status in ("dead", "ok"), out
+        if out.status == "dead":
+            assert "stopped reading" in out.error
+        kernel.start()  # grading goes on with a fresh kernel
+        assert kernel.execute("print(6 * 7)").stdout == "42\n"
+    finally:
+        kernel.shutdown()
+    assert grew_mb < 100, f"the grading process grew by {grew_mb:.0f} MB"
+
+
+def test_display_data_is_counted_and_dropped(tmp_path):
+    kernel = SandboxedKernel(tmp_path / "work", [], Limits(cell_seconds=60))
+    try:
+        kernel.start()
+        out = kernel.execute("from IPython.display import publish_display_data\n"
+                             "for _ in range(4):\n"
+                             "    publish_display_data({'text/plain': 'x' * 10_000_000})\n"
+                             "publish_display_data({'application/x-keep': {'n': 1}})\n",
+                             keep="application/x-keep")
+    finally:
+        kernel.shutdown()
+    assert out.status == "ok"
+    assert out.displays == [{"application/x-keep": {"n": 1}}]
+    assert out.dropped_bytes >= 40_000_000 and out.refused
