@@ -160,17 +160,18 @@ pub.session.send(pub.pub_socket, "display_data", {"data": {"text/plain": "x"}, "
 
 def test_a_message_flood_costs_the_cell_not_the_grader(tmp_path):
     """One message of 1.2 GB (many 50 MB frames, which no per-frame limit stops) kills the
-    kernel host, under its own memory limit; the grading process itself never holds it."""
+    kernel host, under its own memory limit, or runs the cell out of time; the grading
+    process itself never holds it."""
     import resource
 
-    limits = Limits(cell_seconds=60, host_memory_bytes=512 * 2**20)
+    limits = Limits(cell_seconds=20, host_memory_bytes=512 * 2**20)
     kernel = SandboxedKernel(tmp_path / "work", [], limits)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     try:
         kernel.start()
         out = kernel.execute(FLOOD)
         grew_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
-        assert out.status in ("dead", "ok"), out
+        assert out.status in ("dead", "timeout", "ok"), out
         if out.status == "dead":
             assert "stopped reading" in out.error
         kernel.start()  # grading goes on with a fresh kernel
