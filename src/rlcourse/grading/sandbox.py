@@ -94,18 +94,6 @@ def folders_to_hidden(path: Path, hidden: list[Path]) -> list[str]:
     return out
 
 
-def bubblewrap_available() -> bool:
-    """True when ``bwrap`` exists and can start a sandbox here."""
-    bwrap = shutil.which("bwrap")
-    if not bwrap:
-        return False
-    import subprocess
-
-    probe = subprocess.run([bwrap, "--ro-bind", "/", "/", "--dev", "/dev", "--unshare-net",
-                            "true"], capture_output=True, timeout=30)
-    return probe.returncode == 0
-
-
 # The variables a kernel may inherit from the grader: numerical-library settings that this
 # machine may need to compute correctly (older OpenBLAS builds on some processors), and
 # rendering. Nothing else of the grader's environment reaches student code.
