@@ -195,3 +195,31 @@ def test_display_data_is_counted_and_dropped(tmp_path):
     assert out.status == "ok"
     assert out.displays == [{"application/x-keep": {"n": 1}}]
     assert out.dropped_bytes >= 40_000_000 and out.refused
+
+
+@pytest.mark.parametrize("sandbox", ["auto", "none"])
+def test_a_hung_kernel_is_gone_after_its_host_is_killed(tmp_path, sandbox):
+    """A kernel that hangs is killed with its host, with or without bubblewrap."""
+    import os
+    import time
+
+    kernel = SandboxedKernel(tmp_path / "work", [], Limits(cell_seconds=60), sandbox=sandbox)
+    try:
+        kernel.start()
+        pid = kernel._kernel_pid
+        assert pid
+        # The cell is left running (the host stops waiting at once), then the host is killed,
+        # as the grader kills a host that stops answering.
+        assert kernel.execute("import time\nwhile True: time.sleep(0.1)", timeout=0.001).status \
+            == "timeout"
+        kernel._kill_host()
+        for _ in range(50):
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.1)
+        else:
+            pytest.fail(f"the kernel (pid {pid}) outlived its host")
+    finally:
+        kernel.shutdown()

@@ -400,7 +400,8 @@ def _host_main() -> None:
         try:
             if command["op"] == "start":
                 kernel.start()
-                answer = {"ok": True}
+                process = getattr(kernel.km.provisioner, "process", None)
+                answer = {"ok": True, "pid": getattr(process, "pid", None)}
             elif command["op"] == "execute":
                 answer = {"ok": True, "result": asdict(kernel.execute(
                     command["code"], float(command["timeout"]), command.get("keep")))}
@@ -488,15 +489,19 @@ class SandboxedKernel:
             "starts": self._starts})
 
     def _kill_host(self) -> None:
+        """Kill the host, and the kernel it started: the kernel runs in a session of its own,
+        so it would outlive its host without bubblewrap's --die-with-parent."""
         host, self._host = self._host, None
+        kernel, self._kernel_pid = getattr(self, "_kernel_pid", None), None
         self._started = False
-        if host is None:
-            return
-        try:
-            os.killpg(host.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
-        host.wait(timeout=30)
+        for group in (kernel, host.pid if host is not None else None):
+            if group:
+                try:
+                    os.killpg(group, signal.SIGKILL)
+                except (ProcessLookupError, PermissionError):
+                    pass
+        if host is not None:
+            host.wait(timeout=30)
 
     def _ask(self, command: dict, timeout: float) -> dict | None:
         """Send a command; the host's answer, or None if it died or overran ``timeout``."""
@@ -530,6 +535,7 @@ class SandboxedKernel:
             why = answer.get("error") if answer else "the kernel host did not answer"
             self._kill_host()
             raise RuntimeError(f"the kernel did not start: {why}")
+        self._kernel_pid = answer.get("pid") if isinstance(answer.get("pid"), int) else None
         self._started = True
 
     def shutdown(self) -> None:
