@@ -210,8 +210,11 @@ def test_a_hung_kernel_is_gone_after_its_host_is_killed(tmp_path, sandbox):
         assert pid
         # The cell is left running (the host stops waiting at once), then the host is killed,
         # as the grader kills a host that stops answering.
-        assert kernel.execute("import time\nwhile True: time.sleep(0.1)", timeout=0.001).status \
-            == "timeout"
+        # The kernel also blinds ipykernel's own watch on its parent, as a hostile one would.
+        hang = "import os, time\n_ppid = os.getppid()\nos.getppid = lambda: _ppid\n" \
+               "while True:\n    time.sleep(0.1)\n"
+        assert kernel.execute(hang, timeout=0.001).status == "timeout"
+        time.sleep(1.5)  # let the cell start
         kernel._kill_host()
         for _ in range(50):
             try:
