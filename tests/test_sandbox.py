@@ -57,6 +57,7 @@ report = {
   "write_hidden": can(lambda: open(%(repo)r + "/x", "w")),
   "write_tmp": can(lambda: open("/tmp/x", "w").write("ok")),
   "write_work": can(lambda: open("x", "w").write("ok")),
+  "write_sockets": can(lambda: open(%(sockets)r + "/x", "w").write("ok")),
   "fill_tmp": can(fill_tmp),
   "internet": can(connect),
   "loopback": can(loopback),
@@ -84,7 +85,8 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     kernel = SandboxedKernel(tmp_path / "work", hidden, limits, show=shown, replace=replace)
     try:
         kernel.start()
-        out = kernel.execute(PROBE % {"repo": str(REPO), "elsewhere": str(elsewhere)})
+        out = kernel.execute(PROBE % {"repo": str(REPO), "elsewhere": str(elsewhere),
+                                      "sockets": str(tmp_path / "work")})
     finally:
         kernel.shutdown()
     assert out.status == "ok", out.error
@@ -99,6 +101,10 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     assert report["stub_check"] and report["probes"] and report["torch"]
     assert not report["write_repo"] and not report["write_root"] and not report["write_hidden"]
     assert report["write_tmp"] and report["write_work"]
+    import os as _os
+
+    if _os.geteuid() == 0:  # the kernel runs under a uid of its own: the socket folder is closed
+        assert not report["write_sockets"], "the kernel can write to the grader's disk"
     assert not report["fill_tmp"], "the kernel's /tmp has no size limit"
     # /tmp is private: only what the kernel wrote, its working folder, and the way to what is
     # bound back (its socket folder; the package and the venv when they live under /tmp).

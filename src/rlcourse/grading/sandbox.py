@@ -6,7 +6,8 @@ On Linux with bubblewrap (Debian's ``bubblewrap``) the kernel gets:
   cross network namespaces where loopback TCP does not);
 * an empty environment but for a few fixed variables (none of the grader's);
 * a read-only view of the system, a private size-limited ``/tmp`` (its working folder and
-  home) and ``/dev/shm``, and one host folder it may write: the one that holds its sockets;
+  home) and ``/dev/shm``; the host folder that holds its sockets is writable only while it
+  starts (as root; otherwise it stays writable, each file under the file-size limit);
 * no view of the paths the grader hides: the solutions, the hidden checks, the gradebook,
   other students' work, the checks, and the reference modules of the graded and later labs;
 * its own PID namespace, an unprivileged user when the grader runs as root, and rlimits on
@@ -244,6 +245,10 @@ class _HostedKernel:
         kc = km.client()
         kc.start_channels(hb=False)
         kc.wait_for_ready(timeout=60)
+        if self._bwrap and os.geteuid() == 0:
+            # Its sockets are bound: from now on the kernel, under a uid of its own, can write
+            # nothing on the grader's disk (student code runs only after this point).
+            os.chmod(self.workdir, 0o755)
         self.km, self.kc = km, kc
 
     def shutdown(self) -> None:
