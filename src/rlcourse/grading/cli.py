@@ -220,11 +220,12 @@ def main(argv: list[str] | None = None) -> int:
             if args.gradescope:
                 exports._atomic_write(args.gradescope,
                                       json.dumps(exports.gradescope_json(result), indent=1))
-            print(f"{result['student']}: {result['error'] or ''}"
-                  f"{result['score']:g}/{result['max_score']:g} -> {args.out}")
+            why = f" ({result['error']})" if result["error"] else ""
+            print(f"{result['student']}: {result['score']:g}/{result['max_score']:g}{why} "
+                  f"-> {args.out}")
             for flag in result["flags"]:
                 print(f"FLAGGED for review: {flag}", file=sys.stderr)
-            if result["isolation"] != "bubblewrap":
+            if result["isolation"] not in (None, "bubblewrap"):  # None: no kernel was run
                 print("WARNING: graded WITHOUT a sandbox (rlimits only)", file=sys.stderr)
             return 0
         grade_batch(args.lab, args.submissions, args.out, workers=args.workers,
