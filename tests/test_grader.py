@@ -588,6 +588,39 @@ def test_one_hides_the_other_notebooks_beside_the_submission(tmp_path):
     assert any("reads or writes files" in f for f in result["flags"])
 
 
+def test_a_gradebook_outside_the_output_folder_is_hidden_too(tmp_path):
+    """`--gradebook sqlite:///elsewhere/gradebook.db`: the kernel can't read that folder (here
+    it holds last term's gradebook, with a secret in it)."""
+    import uuid
+
+    # Outside /tmp, which the kernel sees only as its own private one anyway.
+    elsewhere = Path("/var/tmp") / f"rlcourse-gradebooks-{uuid.uuid4().hex[:8]}"
+    elsewhere.mkdir()
+    (elsewhere / "last-term.txt").write_text("gradebook-secret-91c2")
+    try:
+        _grade_with_gradebook_in(elsewhere, tmp_path)
+    finally:
+        shutil.rmtree(elsewhere, ignore_errors=True)
+
+
+def _grade_with_gradebook_in(elsewhere: Path, tmp_path: Path) -> None:
+    folder = tmp_path / "subs"
+    folder.mkdir()
+    (folder / "eve.ipynb").write_text(json.dumps(with_answer("rollout",
+        "def rollout(env, policy, max_steps, seed):\n"
+        f"    raise ValueError(open({str(elsewhere / 'last-term.txt')!r}).read())\n")))
+    out = tmp_path / "out"
+    results = grade_batch(LAB, folder, out, workers=1, log=lambda *_: None,
+                          gradebook=f"sqlite:///{elsewhere / 'gradebook.db'}",
+                          limits=Limits(cell_seconds=60))
+    cells = {t["grade_id"]: t for t in results[0]["tests"]}
+    assert cells["check_rollout"]["points"] == 0.0
+    assert any("No such file" in m or "Errno" in m for m in cells["check_rollout"]["messages"])
+    for page in [*out.rglob("*.json"), *out.rglob("*.html"), out / "grades.csv"]:
+        assert "gradebook-secret-91c2" not in page.read_text(), page
+    assert (elsewhere / "gradebook.db").exists()
+
+
 def test_the_notebook_deadline_holds_during_a_cell(tmp_path):
     """Slow bridge calls can't hold a worker past the notebook's limit: the deadline is
     enforced inside each call, not only between cells."""
