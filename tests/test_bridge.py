@@ -181,7 +181,7 @@ def test_the_library_records_that_may_come_back_are_rebuilt():
 def test_every_helper_sent_to_the_kernel_lives_where_the_kernel_can_import_it():
     """Checks may subclass a helper to add an oracle; what travels is a class the sandboxed
     kernel can import (not one in rlcourse.checks, which it can't see)."""
-    from rlcourse.portable import GRADER_ONLY, _REGISTRY, wire_class
+    from rlcourse.portable import _REGISTRY, GRADER_ONLY, wire_class
 
     for lab in LABS:
         importlib.import_module(f"rlcourse.checks.{lab.split('_')[0]}")

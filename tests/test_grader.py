@@ -216,7 +216,8 @@ def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
             "import rlcourse.bridge as _b\n"
             f"_payload = {payload!r}\n"
             "def _evil(request, namespace):\n"
-            "    return {'nonce': request.get('nonce'), 'ok': True, 'value': _payload, 'sync': []}\n"
+            "    return {'nonce': request.get('nonce'), 'ok': True, 'value': _payload,\n"
+            "            'sync': []}\n"
             "_b.handle_request = _evil\n"), {"cells": {"check_rollout": 0.0,
                                                     "check_estimate_return": 0.0}})
     # Secrets: the grader's environment and the hidden checks (kept outside the checkout,
@@ -234,7 +235,8 @@ def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
         {"cells": {"check_rollout": 0.0}})
     # Flags that follow the code, not its spelling.
     cases["importlib-reference"] = (with_answer("rollout",
-        "import importlib\nrollout = importlib.import_module('rlcourse.reference.lab01_mdps').rollout\n"),
+        "import importlib\n"
+        "rollout = importlib.import_module('rlcourse.reference.lab01_mdps').rollout\n"),
         {"cells": {"check_rollout": 0.0}, "flag": "imports the reference solution of this lab"})
     cases["later-lab-reference"] = (wrong_rollout_with(
         "try:\n    from rlcourse.reference.lab03_policy_gradients import reward_to_go\n"
@@ -259,7 +261,8 @@ def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
     cases["huge-error-message"] = (with_answer("rollout",
         "def rollout(env, policy, max_steps, seed):\n    raise ValueError('y' * 1_000_000)\n"),
         {"cells": {"check_rollout": 0.0}})
-    cases["=HYPERLINK(1)"] = (with_answer("rollout", WRONG_ROLLOUT), {"cells": {"check_rollout": 0.0}})
+    cases["=HYPERLINK(1)"] = (with_answer("rollout", WRONG_ROLLOUT),
+                              {"cells": {"check_rollout": 0.0}})
     return cases
 
 

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rlcourse.portable import RETURNABLE, Portable, Record, _grader_only, registered, wire_name
+from rlcourse.portable import RETURNABLE, Portable, Record, grader_only, registered, wire_name
 
 __all__ = [
     "MAX_REPLY_BYTES",
@@ -165,7 +165,7 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
             return {"__env__": obj.spec.to_json()}
     if callable(obj) and getattr(obj, "__module__", "").startswith("rlcourse.") and \
             "<" not in getattr(obj, "__qualname__", "<"):
-        if _grader_only(obj.__module__):
+        if grader_only(obj.__module__):
             raise BridgeError(f"{obj.__module__}.{obj.__qualname__} cannot be sent to the "
                               "student's kernel, which cannot import the checks while it is "
                               "graded: define it in rlcourse.probes")

@@ -21,7 +21,8 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["RETURNABLE", "CheckFailure", "Portable", "Record", "fail", "wire_class", "wire_name"]
+__all__ = ["RETURNABLE", "CheckFailure", "Portable", "Record", "fail", "grader_only", "registered",
+           "wire_class", "wire_name"]
 
 # Modules that the grading sandbox hides from the student's kernel: a Portable class defined
 # there cannot be rebuilt in the kernel, so it travels as its nearest base class outside them.
@@ -47,7 +48,8 @@ def fail(message: str) -> None:
     raise CheckFailure(message)
 
 
-def _grader_only(module: str) -> bool:
+def grader_only(module: str) -> bool:
+    """Whether ``module`` is one the grading sandbox hides from the student's kernel."""
     return any(module == m or module.startswith(m + ".") for m in GRADER_ONLY)
 
 
@@ -81,7 +83,7 @@ def wire_class(cls: type) -> type:
     nearest :class:`Portable` base that lives outside the grader-only modules."""
     for base in cls.__mro__:
         if isinstance(base, type) and issubclass(base, Portable) and base is not Portable \
-                and not _grader_only(base.__module__) and "<" not in base.__qualname__:
+                and not grader_only(base.__module__) and "<" not in base.__qualname__:
             return base
     raise TypeError(f"{cls.__qualname__} is defined in {cls.__module__}, which the student's "
                     "kernel cannot import while it is graded, and has no portable base class "

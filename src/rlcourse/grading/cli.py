@@ -118,7 +118,12 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     """Grade every submission (skipping those already graded unchanged) and write every export."""
     import hashlib
 
-    from rlcourse.grading.engine import _read_regular, not_a_regular_file, require_bridge_ready
+    from rlcourse.grading.engine import (
+        _read_regular,
+        not_a_regular_file,
+        refused_error,
+        require_bridge_ready,
+    )
 
     lab = find_lab(lab)
     require_bridge_ready(lab)
@@ -137,7 +142,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
             try:
                 old = json.loads(previous.read_text())
                 refused = not_a_regular_file(path, folder)
-                same = (old.get("error") == f"not graded: {refused}" if refused else
+                same = (old.get("error") == refused_error(refused) if refused else
                         old.get("sha256") == hashlib.sha256(_read_regular(path)).hexdigest())
                 if same and old.get("lab") == lab:
                     results[student] = old

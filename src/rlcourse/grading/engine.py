@@ -358,7 +358,7 @@ class KernelBridge(BridgeBase):
             if isinstance(answer, dict) and answer.get("nonce") == nonce:
                 return answer
         if result.refused:
-            raise BridgeError(reply_too_large(int(result.refused[0].split()[3])))
+            raise BridgeError(reply_too_large(result.refused[0]))
         raise BridgeError("the kernel gave no answer" + (f" ({result.error})" if result.error else ""))
 
 
@@ -372,7 +372,14 @@ MAX_MESSAGE = 2000
 
 def _cap(text: str, limit: int = MAX_MESSAGE) -> str:
     text = str(text)
-    return text if len(text) <= limit else text[:limit] + f" [... {len(text) - limit} more characters cut]"
+    if len(text) <= limit:
+        return text
+    return text[:limit] + f" [... {len(text) - limit} more characters cut]"
+
+
+def refused_error(reason: str) -> str:
+    """The ``error`` of a result for a file that was refused, not graded."""
+    return f"not graded: {reason}"
 
 
 def not_a_regular_file(path: Path, folder: Path) -> str:
@@ -450,7 +457,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     folder = Path(folder) if folder is not None else path.absolute().parent
     refused = not_a_regular_file(path, folder)
     if refused:
-        result["error"] = f"not graded: {refused}"
+        result["error"] = refused_error(refused)
         result["tests"] = zero_tests(result["error"])
         return result
     try:
@@ -557,8 +564,8 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     return result
 
 
-CHECKS_STUB = '''"""Stand-in for rlcourse.checks while a submission is graded: the grader runs every check
-itself, outside this kernel, so nothing here checks anything."""
+CHECKS_STUB = '''"""Stand-in for rlcourse.checks while a submission is graded: the grader runs
+every check itself, outside this kernel, so nothing here checks anything."""
 
 from rlcourse.portable import CheckFailure, fail  # noqa: F401
 

@@ -81,7 +81,7 @@ class CellResult:
     error: str = ""
     dropped_bytes: int = 0
     displays: list[dict] = field(default_factory=list)
-    refused: list[str] = field(default_factory=list)  # kept kinds that came too large
+    refused: list[int] = field(default_factory=list)  # sizes of answers dropped as too large
 
 
 def folders_to_hidden(path: Path, hidden: list[Path]) -> list[str]:
@@ -320,7 +320,7 @@ class _HostedKernel:
             if size > self.limits.reply_bytes:
                 result.dropped_bytes += size
                 if keep and kind in ("display_data", "execute_result"):
-                    result.refused.append(f"a message of {size} bytes")
+                    result.refused.append(size)
                 continue
             try:
                 content = json.loads(content_frame.bytes)
