@@ -9,16 +9,23 @@ import shutil
 import subprocess
 import sys
 import zipfile
+from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, lab_path, solution_path
+from tests.conftest import REPO, lab_path, shared_once, solution_path
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("gradescope")]
 
 
 @pytest.fixture(scope="module")
 def bundle(tmp_path_factory):
+    """The bundle, built once per run even when xdist splits this group (see shared_once):
+    two `make gradescope` at once would race on build/."""
+    return Path(shared_once(tmp_path_factory, "gradescope-bundle", build_bundle)["path"])
+
+
+def build_bundle(_folder) -> dict:
     result = subprocess.run(["make", "--no-print-directory", "gradescope", "LAB=lab01"], cwd=REPO,
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -29,7 +36,7 @@ def bundle(tmp_path_factory):
     assert "source/solutions/lab01_mdps/lab01_mdps.ipynb" in names
     assert "source/autograder/hidden_checks/lab01.py" in names
     assert not any("egg-info" in n or "__pycache__" in n for n in names)
-    return path
+    return {"path": str(path)}
 
 
 def run_autograder(bundle, tmp_path, submission: bytes | None, link=None) -> dict:
