@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from rlcourse.bridge import BridgeError, LoopbackBridge, decode, encode
+from rlcourse.bridge import BridgeError, LoopbackBridge, StudentError, decode, encode
 from rlcourse.checks import run_check
 from rlcourse.grading.engine import _nbgrader, _source, grade_notebook, parse_checks
 from tests.conftest import LABS, load_notebook, solution_path
@@ -25,12 +25,7 @@ def graded_checks(lab: str):
 
 
 @pytest.mark.parametrize("lab", LABS)
-def test_the_reference_passes_every_check_through_the_bridge_or_the_grader_refuses(lab):
-    checks = importlib.import_module(f"rlcourse.checks.{lab.split('_')[0]}")
-    if not getattr(checks, "BRIDGE_READY", True):
-        with pytest.raises(ValueError, match="cannot yet run outside the student's kernel"):
-            grade_notebook(solution_path(lab), lab, "x")
-        pytest.skip(f"{lab} is not bridge-ready yet; rlcourse-grade refuses it")
+def test_the_reference_passes_every_check_through_the_bridge(lab):
     namespace = dict(vars(importlib.import_module(f"rlcourse.reference.{lab}")))
     bridge = LoopbackBridge(namespace)
     for c in graded_checks(lab):
@@ -117,6 +112,12 @@ HOSTILE = {
     "float-code": {"__float__": "__import__('os').system('touch x')"},
     "handle-string": {"__handle__": "rlcourse.grading.cli:os"},
     "pickle": {"__pickle__": "gASV"},
+    "student-function": {"__student__": {"__dict__": {"name": "open"}}},
+    "student-method": {"__student__": {"__dict__": {"handle": 1, "method": "__init__"}}},
+    "student-probe": {"__student__": {"__dict__": {"probe": {
+        "__portable__": "rlcourse.probes:Mutates", "args": {"__dict__": {
+            "fn": {"__function__": "builtins:exec"}, "args": ["open('x', 'w')"]}},
+        "sync": _EMPTY}, "method": "run"}}},
     "deep-nesting": json.loads("[" * 200 + "]" * 200),
 }
 
@@ -193,6 +194,42 @@ def test_every_helper_sent_to_the_kernel_lives_where_the_kernel_can_import_it():
         except TypeError:
             pytest.fail(f"{name} can't be rebuilt in the sandboxed kernel")
         assert not base.__module__.startswith(GRADER_ONLY), name
+
+
+def test_a_probe_runs_beside_the_students_functions_and_answers_in_data():
+    """A probe carries the student's functions by name; it runs in the "kernel" (here the
+    loopback's namespace), so an in-place change and thousands of draws come back as data."""
+    from rlcourse.bridge import RemoteProbe, in_kernel
+    from rlcourse.probes import Draws, Mutates
+
+    def bump(q, i):
+        q[i] += 1.0
+        return "done"
+
+    calls = []
+
+    def pick(n, rng):
+        calls.append(1)
+        return int(rng.integers(n))
+
+    bridge = LoopbackBridge({"bump": bump, "pick": pick})
+    probe = in_kernel(Mutates(bridge.function("bump"), (np.zeros(3), 1)))
+    assert isinstance(probe, RemoteProbe)
+    value, (table, _) = probe.run()
+    assert value == "done" and table.tolist() == [0.0, 1.0, 0.0]
+    first, rest, _ = in_kernel(Draws(bridge.function("pick"), (4,), 1000, seed=3)).run()
+    assert len(calls) == 1000 and rest.shape == (999,) and 0 <= first < 4
+    # In a notebook the same probe runs right there, on the same draws.
+    local_first, local_rest, _ = in_kernel(Draws(pick, (4,), 1000, seed=3)).run()
+    assert local_first == first and np.array_equal(local_rest, rest)
+
+
+def test_a_probe_is_only_ever_a_library_portable():
+    bridge = LoopbackBridge({"f": lambda: 1})
+    request = {"op": "call", "target": {"probe": {"__function__": "rlcourse.export:main"},
+                                        "method": "__call__"}}
+    with pytest.raises(StudentError, match="a probe must be a Portable"):
+        bridge.request(request, (), {})
 
 
 def test_objects_that_cannot_cross_are_named():

@@ -7,16 +7,15 @@ import pytest
 
 from rlcourse.checks import names, run_check
 from rlcourse.checks.lab06 import (
-    Recorder,
     Rule,
     make_env,
     parse_log,
     policy_value,
-    recording_env,
     replay,
     value_iteration,
 )
 from rlcourse.mdp import TabularMDP
+from rlcourse.probes import RecordEvents
 from rlcourse.reference import lab06_sampled_backups as reference
 from tests.conftest import mutant_first_failure
 from tests.mutants.lab06 import MUTANTS
@@ -94,12 +93,12 @@ def test_greedy_policy_of_q_star_is_optimal_on_frozen_lake():
 
 
 def test_replay_of_the_reference_log_reproduces_its_q_table():
-    recorder = Recorder()
-    env = recording_env(make_env("FrozenLake-v1", max_episode_steps=5), recorder)
+    events = []
+    env = RecordEvents(make_env("FrozenLake-v1", max_episode_steps=5), events)
     result = reference.q_learning(env, 500, 0.9, reference.polynomial_step_size(0.7),
                                   reference.uniform_random, seed=4)
     env.close()
-    steps, episodes = parse_log(recorder, "q_learning(...)", 500, 4)
+    steps, episodes = parse_log(events, "q_learning(...)", 500, 4)
     q, visits = replay(steps, 16, 4, 0.9, reference.polynomial_step_size(0.7), Rule(sarsa=False))
     np.testing.assert_allclose(result.q, q, atol=1e-12)
     np.testing.assert_array_equal(result.visits, visits)

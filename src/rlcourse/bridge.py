@@ -46,10 +46,13 @@ __all__ = [
     "Record",
     "RemoteCallable",
     "RemoteObject",
+    "RemoteProbe",
     "StudentError",
+    "bridge_of",
     "decode",
     "decode_request",
     "encode",
+    "in_kernel",
     "serve",
 ]
 
@@ -139,6 +142,8 @@ def encode(obj: Any, handles: dict[int, Any] | None = None, *, records: bool = T
         return {"__dict__": {k: encode(v, handles, records=records) for k, v in obj.items()}}
     if isinstance(obj, RemoteObject):
         return {"__handle__": obj.handle}
+    if isinstance(obj, RemoteCallable):  # the student's own function, handed to a probe
+        return {"__student__": obj._target()}
     if isinstance(obj, Portable):
         return {"__portable__": wire_name(type(obj)), "args": encode(obj.portable_args(), handles),
                 "sync": encode({k: getattr(obj, k) for k in obj.sync}, handles)}
@@ -298,9 +303,10 @@ def _decode(data: Any, bridge: Any, depth: int) -> Any:
         if type(data["__handle__"]) is not int:
             raise BridgeError("a handle must be an integer")
         return RemoteObject(bridge, data["__handle__"])
-    for tag in ("__env__", "__function__"):
+    for tag, what in (("__env__", "envs"), ("__function__", "functions"),
+                      ("__student__", "functions")):
         if tag in data:
-            raise BridgeError(f"the kernel may not send {tag.strip('_')}s to the grader: "
+            raise BridgeError(f"the kernel may not send {what} to the grader: "
                               "only plain data travels that way")
     raise BridgeError(f"unknown bridge data with keys {sorted(str(k)[:40] for k in data)[:8]}")
 
@@ -346,17 +352,21 @@ def _resolve(name: str):
     return obj
 
 
-def decode_request(data: Any, handles: dict[int, Any]) -> Any:
+def decode_request(data: Any, handles: dict[int, Any], namespace: dict | None = None) -> Any:
     """Decode what the grader sent, in the kernel: plain data, and also envs, the checks'
-    Portable helpers, library functions and handles to objects this kernel holds."""
+    Portable helpers, library functions, handles to objects this kernel holds, and the
+    student's own functions by their name in ``namespace``."""
     if isinstance(data, list):
-        return [decode_request(x, handles) for x in data]
+        return [decode_request(x, handles, namespace) for x in data]
     if not isinstance(data, dict):
         return _decode(data, None, 0)
     if "__tuple__" in data:
-        return tuple(decode_request(x, handles) for x in data["__tuple__"])
+        return tuple(decode_request(x, handles, namespace) for x in data["__tuple__"])
     if "__dict__" in data:
-        return {str(k): decode_request(v, handles) for k, v in data["__dict__"].items()}
+        return {str(k): decode_request(v, handles, namespace)
+                for k, v in data["__dict__"].items()}
+    if "__student__" in data:
+        return _target(data["__student__"], handles, namespace or {})
     if "__env__" in data:
         import gymnasium as gym
 
@@ -365,8 +375,8 @@ def decode_request(data: Any, handles: dict[int, Any]) -> Any:
         cls = _resolve(str(data["__portable__"]))
         if not (isinstance(cls, type) and issubclass(cls, Portable)):
             raise BridgeError(f"{data['__portable__']} is not a portable class")
-        obj = cls(**decode_request(data["args"], handles))
-        for key, value in decode_request(data["sync"], handles).items():
+        obj = cls(**decode_request(data["args"], handles, namespace))
+        for key, value in decode_request(data["sync"], handles, namespace).items():
             setattr(obj, key, value)
         return obj
     if "__function__" in data:
@@ -376,7 +386,8 @@ def decode_request(data: Any, handles: dict[int, Any]) -> Any:
             raise BridgeError("a handle to an object that no longer exists")
         return handles[data["__handle__"]]
     if "__record__" in data:
-        return Record(str(data["__record__"]), decode_request(data.get("fields"), handles))
+        return Record(str(data["__record__"]),
+                      decode_request(data.get("fields"), handles, namespace))
     return _decode(data, None, 0)
 
 
@@ -412,19 +423,10 @@ def handle_request(request: dict, namespace: dict) -> dict:
     """Run one request in ``namespace`` and return the response (no I/O)."""
     nonce = request.get("nonce")
     try:
-        args = decode_request(request.get("args", []), _KERNEL_HANDLES)
-        kwargs = decode_request(request.get("kwargs", {"__dict__": {}}), _KERNEL_HANDLES)
-        target = request["target"]
-        if "handle" in target:
-            owner = _KERNEL_HANDLES.get(int(target["handle"]))
-            if owner is None:
-                raise BridgeError("a handle to an object that no longer exists")
-            fn = getattr(owner, str(target["method"]))
-        else:
-            name = str(target["name"])
-            if name not in namespace:
-                raise NameError(f"name {name!r} is not defined")
-            fn = namespace[name]
+        args = decode_request(request.get("args", []), _KERNEL_HANDLES, namespace)
+        kwargs = decode_request(request.get("kwargs", {"__dict__": {}}), _KERNEL_HANDLES,
+                                namespace)
+        fn = _target(request["target"], _KERNEL_HANDLES, namespace)
         op = request.get("op", "call")
         if op == "call":
             value = fn(*args, **kwargs)
@@ -445,6 +447,25 @@ def handle_request(request: dict, namespace: dict) -> dict:
     except Exception as exc:  # the student's code (or the request) failed: report it as data
         return {"nonce": nonce, "ok": False, "error": {
             "type": type(exc).__name__, "message": str(exc)[:MAX_TEXT], "where": _where(exc)}}
+
+
+def _target(target: dict, handles: dict[int, Any], namespace: dict) -> Callable:
+    """What a request calls: a name in the notebook, a method of an object the kernel holds,
+    or a method of a probe (a :class:`Portable` of the library that runs student code here)."""
+    if "probe" in target:
+        probe = decode_request(target["probe"], handles, namespace)
+        if not isinstance(probe, Portable):
+            raise BridgeError("a probe must be a Portable object of the library")
+        return getattr(probe, str(target["method"]))
+    if "handle" in target:
+        owner = handles.get(int(target["handle"]))
+        if owner is None:
+            raise BridgeError("a handle to an object that no longer exists")
+        return getattr(owner, str(target["method"]))
+    name = str(target["name"])
+    if name not in namespace:
+        raise NameError(f"name {name!r} is not defined")
+    return namespace[name]
 
 
 def _gradient(cls: Callable, params: tuple, request: dict) -> tuple:
@@ -484,10 +505,13 @@ class RemoteCallable:
     """A student's function (or a method of an object the kernel holds), called over a bridge."""
 
     def __init__(self, bridge: Any, name: str | None = None, handle: int | None = None,
-                 method: str | None = None):
+                 method: str | None = None, probe: Portable | None = None):
         self.bridge, self.name, self.handle, self.method = bridge, name, handle, method
+        self.probe = probe
 
     def _target(self) -> dict:
+        if self.probe is not None:
+            return {"probe": encode(self.probe), "method": self.method}
         if self.handle is not None:
             return {"handle": self.handle, "method": self.method}
         return {"name": self.name}
@@ -522,6 +546,49 @@ class RemoteObject:
         if name.startswith("_"):
             raise AttributeError(name)
         return RemoteCallable(self._bridge, handle=self._handle, method=name)
+
+
+class RemoteProbe:
+    """A probe that runs in the kernel: a :class:`Portable` of the library that calls the
+    student's functions there, many times or in an order it records, and returns plain data.
+
+    The probe travels as its class name and constructor arguments, the student's functions
+    among them by name; its methods are called in the kernel, and only their answers come
+    back, decoded as plain data like any other answer.
+    """
+
+    def __init__(self, bridge: Any, probe: Portable):
+        self._bridge, self._probe = bridge, probe
+
+    def __getattr__(self, name: str) -> RemoteCallable:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return RemoteCallable(self._bridge, method=name, probe=self._probe)
+
+
+def bridge_of(value: Any) -> Any:
+    """The bridge of the first remote function or object inside ``value`` (a Portable's
+    arguments, lists, tuples, dicts), or None when everything in it is local."""
+    if isinstance(value, RemoteCallable):
+        return value.bridge
+    if isinstance(value, RemoteObject):
+        return value._bridge
+    if isinstance(value, Portable):
+        return bridge_of(value.portable_args())
+    items = value.values() if isinstance(value, dict) else value \
+        if isinstance(value, (list, tuple)) else ()
+    for item in items:
+        found = bridge_of(item)
+        if found is not None:
+            return found
+    return None
+
+
+def in_kernel(probe: Portable) -> Any:
+    """``probe`` itself in a notebook; under the grader, a :class:`RemoteProbe` whose methods
+    run in the student's kernel, next to the student functions it holds."""
+    bridge = bridge_of(probe)
+    return probe if bridge is None else RemoteProbe(bridge, probe)
 
 
 class BridgeBase:

@@ -489,3 +489,255 @@ class HashPolicy(Portable):
     def act(self, obs):
         self.n_calls += 1
         return self.action(obs)
+
+# ---------------------------------------------------------------------------------------------
+# Probes: run student functions in the kernel, many times or in a recorded order
+# ---------------------------------------------------------------------------------------------
+# A check hands a probe to ``rlcourse.bridge.in_kernel`` and calls one of its methods. In a
+# notebook the probe runs right there; under the grader it is rebuilt in the student's kernel,
+# beside the student's functions, and only its answer (plain data) travels back. Use one
+# where a check needs what a single call over the bridge cannot show: what a function changed
+# in place, thousands of draws from one Generator, or the order of calls across an env and a
+# policy.
+
+
+class Mutates(Portable):
+    """``fn(*args)``, answered with the arguments as they are after the call.
+
+    Over the bridge the arguments are the kernel's copies, so a check that needs to see what
+    the function changed in place (a table updated by ``q[s, a] += ...``) reads them here.
+    """
+
+    def __init__(self, fn: Callable, args: tuple):
+        self.fn, self.args = fn, tuple(args)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args}
+
+    def run(self) -> tuple:
+        """``(fn(*args), args)``."""
+        return self.fn(*self.args), self.args
+
+
+class Draws(Portable):
+    """``fn(*args, rng)`` called ``n_draws`` times with one Generator seeded with ``seed``.
+
+    Answers ``(first, rest, args)``: the first answer as it came (so a check can say what is
+    wrong with its type), the others as an int64 array, and the arguments after all the calls.
+    When the first answer is not an integer the rest are not drawn.
+    """
+
+    def __init__(self, fn: Callable, args: tuple, n_draws: int, seed: int):
+        self.fn, self.args, self.n_draws, self.seed = fn, tuple(args), int(n_draws), int(seed)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args, "n_draws": self.n_draws, "seed": self.seed}
+
+    def run(self) -> tuple:
+        rng = np.random.default_rng(self.seed)
+        first = self.fn(*self.args, rng)
+        if isinstance(first, (bool, np.bool_)) or not isinstance(first, (int, np.integer)):
+            return first, np.zeros(0, dtype=np.int64), self.args
+        rest = [int(self.fn(*self.args, rng)) for _ in range(self.n_draws - 1)]
+        return first, np.asarray(rest, dtype=np.int64), self.args
+
+
+class RngUse(Portable):
+    """Whether ``fn(*args, rng)`` draws only from the ``rng`` it is given.
+
+    Answers three lists of 200 actions: from two Generators seeded alike, with numpy's global
+    generator reseeded differently before each (its state is put back after), and from a
+    Generator with the next seed.
+    """
+
+    def __init__(self, fn: Callable, args: tuple, seed: int, n_draws: int = 200):
+        self.fn, self.args, self.seed, self.n_draws = fn, tuple(args), int(seed), int(n_draws)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args, "seed": self.seed, "n_draws": self.n_draws}
+
+    def _draws(self, rng: np.random.Generator) -> list[int]:
+        return [int(self.fn(*self.args, rng)) for _ in range(self.n_draws)]
+
+    def run(self) -> tuple[list[int], list[int], list[int]]:
+        saved = np.random.get_state()
+        try:
+            np.random.seed(self.seed % 2**32)
+            first = self._draws(np.random.default_rng(self.seed))
+            np.random.seed((self.seed + 12345) % 2**32)
+            second = self._draws(np.random.default_rng(self.seed))
+        finally:
+            np.random.set_state(saved)
+        return first, second, self._draws(np.random.default_rng(self.seed + 1))
+
+
+# ---------------------------------------------------------------------------------------------
+# lab 06: behaviour policies, step sizes and recorded learning loops
+# ---------------------------------------------------------------------------------------------
+
+
+class UniformBehaviour(Portable):
+    """``policy(q_values, rng)``: a uniformly random action."""
+
+    def portable_args(self) -> dict:
+        return {}
+
+    def __call__(self, q_values, rng: np.random.Generator) -> int:
+        return int(rng.integers(np.shape(q_values)[0]))
+
+
+class ExploringPolicy(Portable):
+    """``policy(q_values, rng)`` of the checks' own, so that the loop checks of lab 06 do not
+    depend on the student's exploration exercise.
+
+    ``kind="epsilon"``: with probability ``param`` a uniform action, else the first argmax.
+    ``kind="boltzmann"``: an action drawn with probabilities ``exp(q / param)``, normalized.
+    """
+
+    def __init__(self, kind: str, param: float):
+        if kind not in ("epsilon", "boltzmann"):
+            raise ValueError(f"kind must be 'epsilon' or 'boltzmann', got {kind!r}")
+        self.kind, self.param = kind, float(param)
+
+    def portable_args(self) -> dict:
+        return {"kind": self.kind, "param": self.param}
+
+    def __call__(self, q_values, rng: np.random.Generator) -> int:
+        q_values = np.asarray(q_values, dtype=np.float64)
+        if self.kind == "epsilon":
+            if rng.random() < self.param:
+                return int(rng.integers(q_values.shape[0]))
+            return int(np.argmax(q_values))
+        weights = np.exp((q_values - q_values.max()) / self.param)
+        return int(rng.choice(q_values.shape[0], p=weights / weights.sum()))
+
+
+class PowerStepSize(Portable):
+    """``step_size(n) = alpha / n**omega``; ``omega = 0`` is the constant ``alpha``."""
+
+    def __init__(self, omega: float, alpha: float = 1.0):
+        self.omega, self.alpha = float(omega), float(alpha)
+
+    def portable_args(self) -> dict:
+        return {"omega": self.omega, "alpha": self.alpha}
+
+    def __call__(self, n) -> float:
+        return self.alpha * float(n) ** -self.omega
+
+
+class RecordEvents(gym.Wrapper):
+    """Appends ``("reset", seed, obs)`` and ``("step", action, next_obs, reward, terminated,
+    truncated)`` to ``events`` for each reset and step of a discrete env."""
+
+    def __init__(self, env: gym.Env, events: list):
+        super().__init__(env)
+        self.events = events
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.events.append(("reset", seed, int(obs)))
+        return obs, info
+
+    def step(self, action):
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        self.events.append(("step", action, int(next_obs), float(reward), bool(terminated),
+                            bool(truncated)))
+        return next_obs, reward, terminated, truncated, info
+
+
+class RandomTermination(gym.Wrapper):
+    """Ends each step with ``terminated=True`` with ``probability``, in any state.
+
+    Toy-text terminal states keep ``Q = 0`` forever, so there bootstrapping through
+    ``terminated`` changes nothing; here a terminated step can land on a state with a
+    non-zero ``Q``, so the mistake shows. Seeded by ``reset(seed=...)``.
+    """
+
+    def __init__(self, env: gym.Env, probability: float):
+        super().__init__(env)
+        self.probability = probability
+        self._end_rng = np.random.default_rng(0)
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            self._end_rng = np.random.default_rng(10_007 + seed)
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        if not terminated and self._end_rng.random() < self.probability:
+            terminated, truncated = True, False
+        return next_obs, reward, terminated, truncated, info
+
+
+class StateReward(gym.Wrapper):
+    """Adds a fixed reward in ``[-0.2, 0.2]`` for each state arrived in.
+
+    FrozenLake pays only at the goal, which a short time limit puts out of reach; with all
+    rewards 0 every Q-table is 0 and a replay could not tell right from wrong.
+    """
+
+    def __init__(self, env: gym.Env, seed: int = 0):
+        super().__init__(env)
+        self.bonus = np.random.default_rng(seed).uniform(-0.2, 0.2,
+                                                          size=int(env.observation_space.n))
+
+    def step(self, action):
+        next_obs, reward, terminated, truncated, info = self.env.step(action)
+        reward = float(reward) + float(self.bonus[int(next_obs)])
+        return next_obs, reward, terminated, truncated, info
+
+
+class RecordingTabularPolicy:
+    """Wraps ``policy(q_values, rng)``; appends ``("policy", q_values shown, action)``."""
+
+    def __init__(self, policy: Callable, events: list, n_actions: int, name: str):
+        self.policy, self.events, self.n_actions, self.name = policy, events, n_actions, name
+
+    def __call__(self, q_values, rng):
+        shown = np.array(q_values, dtype=np.float64, copy=True)
+        if shown.shape != (self.n_actions,):
+            fail(f"{self.name} was called with q_values of shape {shown.shape}; pass the row "
+                 f"q[obs] of shape ({self.n_actions},)")
+        if not isinstance(rng, np.random.Generator):
+            fail(f"{self.name} was called with rng={rng!r}; pass the numpy Generator "
+                 "rng = np.random.default_rng(seed)")
+        action = self.policy(shown.copy(), rng)
+        self.events.append(("policy", shown, int(action)))
+        return action
+
+
+class RecordedLoop(Portable):
+    """Runs a learning loop ``loop(env, n_steps, gamma, step_size, policy, seed)`` on a recorded
+    env with a recorded policy, and answers ``{"result": ..., "events": [...]}``: what the
+    loop returned, and every reset, step and policy call, in the order they happened."""
+
+    def __init__(self, loop: Callable, env_id: str, env_kwargs: dict, n_steps: int,
+                 gamma: float, omega: float, policy: Callable, role: str, seed: int,
+                 end_probability: float = 0.0, state_rewards: bool = False):
+        self.loop, self.env_id, self.env_kwargs = loop, env_id, dict(env_kwargs)
+        self.n_steps, self.gamma, self.omega = int(n_steps), float(gamma), float(omega)
+        self.policy, self.role, self.seed = policy, role, int(seed)
+        self.end_probability, self.state_rewards = float(end_probability), bool(state_rewards)
+
+    def portable_args(self) -> dict:
+        return {"loop": self.loop, "env_id": self.env_id, "env_kwargs": self.env_kwargs,
+                "n_steps": self.n_steps, "gamma": self.gamma, "omega": self.omega,
+                "policy": self.policy, "role": self.role, "seed": self.seed,
+                "end_probability": self.end_probability, "state_rewards": self.state_rewards}
+
+    def run(self) -> dict:
+        events: list = []
+        env = make_env(self.env_id, **self.env_kwargs)
+        if self.end_probability:
+            env = RandomTermination(env, self.end_probability)
+        if self.state_rewards:
+            env = StateReward(env, self.seed)
+        env = RecordEvents(env, events)
+        policy = RecordingTabularPolicy(self.policy, events, int(env.action_space.n), self.role)
+        try:
+            result = self.loop(env, self.n_steps, self.gamma, PowerStepSize(self.omega), policy,
+                               self.seed)
+        finally:
+            env.close()
+        return {"result": result, "events": events}

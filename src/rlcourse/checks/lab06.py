@@ -23,16 +23,23 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, register
+from rlcourse.probes import (
+    Draws,
+    ExploringPolicy,
+    Mutates,
+    PowerStepSize,
+    RecordedLoop,
+    RngUse,
+    UniformBehaviour,
+)
 
 Z_TOLERANCE = 5.0  # statistical checks allow 5 standard errors per action frequency
 
-
-
-# These checks wrap the student's env and policy in recorders whose logs they read after the
-# call, and the one-step updates change q in place: neither crosses the grader's data-only
-# bridge yet, so `rlcourse-grade` refuses lab 06 (use nbgrader autograde for it for now).
-BRIDGE_READY = False
+# What a check hands the student's code runs where that code runs: in the notebook, or in the
+# kernel under the grader. The draws, the in-place updates and the recorded loops go through
+# probes (rlcourse.probes), which run there and answer with plain data.
 
 # ---------------------------------------------------------------------------------------------
 # Oracles on the model
@@ -82,13 +89,14 @@ def _as_action(value, n_actions: int, describe: str) -> int:
     return int(value)
 
 
-def draw_many(select: Callable[[np.random.Generator], object], n_draws: int, n_actions: int,
-              seed: int, describe: str) -> np.ndarray:
-    """Call ``select(rng)`` ``n_draws`` times with one seeded Generator; return the counts."""
-    rng = np.random.default_rng(seed)
-    first = _as_action(call(select, rng, describe=describe), n_actions, describe)
-    actions = [first] + [int(select(rng)) for _ in range(n_draws - 1)]
-    return np.bincount(np.asarray(actions), minlength=n_actions)
+def draw_many(fn: Callable, args: tuple, n_draws: int, n_actions: int, seed: int,
+              describe: str) -> tuple[np.ndarray, tuple]:
+    """Call ``fn(*args, rng)`` ``n_draws`` times with one seeded Generator; return the counts
+    of each action and the arguments as they are after the calls."""
+    first, rest, after = call(in_kernel(Draws(fn, args, n_draws, seed)).run, describe=describe)
+    first = _as_action(first, n_actions, describe)
+    actions = np.concatenate([[first], np.asarray(rest, dtype=np.int64)])
+    return np.bincount(actions, minlength=n_actions), after
 
 
 def worst_deviation(counts: np.ndarray, probs: np.ndarray) -> tuple[int, float]:
@@ -120,10 +128,9 @@ def check_epsilon_greedy_case(epsilon_greedy: Callable, q_values: np.ndarray, ep
     """Draw frequencies of ``epsilon_greedy`` must match the exact distribution (5 SE)."""
     n = q_values.shape[0]
     describe = f"epsilon_greedy(q_values={_fmt(q_values)}, epsilon={epsilon}, rng)"
-    before = q_values.copy()
-    counts = draw_many(lambda rng: epsilon_greedy(q_values, epsilon, rng), n_draws, n, seed,
-                       describe)
-    if not np.array_equal(before, q_values):
+    counts, (after, _) = draw_many(epsilon_greedy, (q_values, epsilon), n_draws, n, seed,
+                                   describe)
+    if not np.array_equal(after, q_values):
         fail(f"{describe} changed q_values; read the row, don't modify it")
     probs = epsilon_greedy_probs(q_values, epsilon)
     action, z = worst_deviation(counts, probs)
@@ -152,24 +159,14 @@ def check_epsilon_greedy_case(epsilon_greedy: Callable, q_values: np.ndarray, ep
          f"otherwise take np.argmax(q_values) = {greedy}")
 
 
-def check_uses_rng(select: Callable[[np.random.Generator], object], describe: str,
-                   seed: int) -> None:
-    """Two Generators with the same seed must give the same draws, whatever np.random does."""
-    first_rng, second_rng = np.random.default_rng(seed), np.random.default_rng(seed)
-    # Reseed numpy's global generator between the two runs, and put its state back after.
-    saved = np.random.get_state()
-    try:
-        np.random.seed(seed % 2**32)
-        first = [int(call(select, first_rng, describe=describe)) for _ in range(200)]
-        np.random.seed((seed + 12345) % 2**32)
-        second = [int(select(second_rng)) for _ in range(200)]
-    finally:
-        np.random.set_state(saved)
+def check_uses_rng(fn: Callable, args: tuple, describe: str, seed: int) -> None:
+    """``fn(*args, rng)`` from two Generators seeded alike must give the same draws, whatever
+    np.random does; and different draws for another seed."""
+    first, second, third = call(in_kernel(RngUse(fn, args, seed)).run, describe=describe)
     if first != second:
         fail(f"{describe} gave different actions from two Generators seeded alike: draw every "
              "random number from the rng you are given (rng.random(), rng.integers(...), "
              "rng.choice(...)), not from np.random or random")
-    third = [int(select(np.random.default_rng(seed + 1))) for _ in range(200)]
     if len(set(first)) > 1 and first == third:
         fail(f"{describe} gave the same 200 actions for two different rng seeds; draw from "
              "the rng you are given")
@@ -193,7 +190,7 @@ def check_epsilon_greedy(epsilon_greedy: Callable, *, seed: int = 0) -> int:
     check_epsilon_greedy_case(epsilon_greedy, rng.normal(size=5), 1.0, 20_000, seed + n)
     n += 1
     q_values = rng.normal(size=4)
-    check_uses_rng(lambda g: epsilon_greedy(q_values, 0.5, g),
+    check_uses_rng(epsilon_greedy, (q_values, 0.5),
                    f"epsilon_greedy(q_values={_fmt(q_values)}, epsilon=0.5, rng)", seed)
     return n + 1
 
@@ -210,9 +207,9 @@ def check_boltzmann_probs_case(boltzmann_probs: Callable, q_values: np.ndarray,
     """``boltzmann_probs`` must equal the softmax oracle, and be finite."""
     n = q_values.shape[0]
     describe = f"boltzmann_probs(q_values={_fmt(q_values)}, temperature={temperature})"
-    before = q_values.copy()
-    probs = call(boltzmann_probs, q_values, temperature, describe=describe)
-    if not np.array_equal(before, q_values):
+    probs, (after, _) = call(in_kernel(Mutates(boltzmann_probs, (q_values, temperature))).run,
+                             describe=describe)
+    if not np.array_equal(after, q_values):
         fail(f"{describe} changed q_values; compute on a copy")
     probs = np.asarray(probs, dtype=np.float64)
     if probs.shape != (n,):
@@ -240,8 +237,7 @@ def check_boltzmann_draws(boltzmann: Callable, q_values: np.ndarray, temperature
     """Draw frequencies of ``boltzmann`` must match the softmax oracle (5 SE)."""
     n = q_values.shape[0]
     describe = f"boltzmann(q_values={_fmt(q_values)}, temperature={temperature}, rng)"
-    counts = draw_many(lambda rng: boltzmann(q_values, temperature, rng), n_draws, n, seed,
-                       describe)
+    counts, _ = draw_many(boltzmann, (q_values, temperature), n_draws, n, seed, describe)
     probs = softmax_oracle(q_values, temperature)
     action, z = worst_deviation(counts, probs)
     if z <= Z_TOLERANCE:
@@ -273,7 +269,7 @@ def check_boltzmann(boltzmann_probs: Callable, boltzmann: Callable, *, seed: int
         check_boltzmann_draws(boltzmann, rng.normal(size=n_actions), temperature, 10_000, seed + n)
         n += 1
     q_values = rng.normal(size=4)
-    check_uses_rng(lambda g: boltzmann(q_values, 1.0, g),
+    check_uses_rng(boltzmann, (q_values, 1.0),
                    f"boltzmann(q_values={_fmt(q_values)}, temperature=1.0, rng)", seed)
     return n + 1
 
@@ -319,8 +315,8 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
     args += [case.terminated, case.alpha, case.gamma]
     shown = ", ".join(f"{a:g}" if isinstance(a, float) else str(a) for a in args[1:])
     describe = f"{name}(q, {shown}){case.note}"
-    table = args[0]
-    td_error = call(update, *args, describe=describe)
+    td_error, after = call(in_kernel(Mutates(update, tuple(args))).run, describe=describe)
+    table = np.asarray(after[0])
     expected_error, expected_value = expected_update(q, case, sarsa)
     if isinstance(td_error, np.ndarray) and td_error.shape == q.shape:
         fail(f"{describe} returned an array of shape {q.shape}; return the TD error delta, a "
@@ -426,103 +422,9 @@ def check_sarsa_update(sarsa_update: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass
-class Recorder:
-    """The ordered log of an env and a policy, one tuple per event.
-
-    The first item names its kind, ``"reset"``, ``"step"`` or ``"policy"``; see
-    :func:`recording_env` and :class:`RecordingPolicy` for the rest.
-    """
-
-    events: list = field(default_factory=list)
-
-
-def recording_env(env, recorder: Recorder):
-    """Wrap ``env`` so that each reset and step is appended to ``recorder.events``."""
-    import gymnasium as gym
-
-    class RecordEvents(gym.Wrapper):
-        def reset(self, *, seed=None, options=None):
-            obs, info = self.env.reset(seed=seed, options=options)
-            recorder.events.append(("reset", seed, int(obs)))
-            return obs, info
-
-        def step(self, action):
-            next_obs, reward, terminated, truncated, info = self.env.step(action)
-            recorder.events.append(("step", action, int(next_obs), float(reward),
-                                    bool(terminated), bool(truncated)))
-            return next_obs, reward, terminated, truncated, info
-
-    return RecordEvents(env)
-
-
-def random_termination_env(env, probability: float):
-    """End each step of ``env`` with ``terminated=True`` with ``probability``, in any state.
-
-    Toy-text terminal states keep ``Q = 0`` forever, so there bootstrapping through
-    ``terminated`` changes nothing; here a terminated step can land on a state with a
-    non-zero ``Q``, so the mistake shows. Seeded by ``reset(seed=...)``.
-    """
-    import gymnasium as gym
-
-    class RandomTermination(gym.Wrapper):
-        def __init__(self, inner):
-            super().__init__(inner)
-            self._end_rng = np.random.default_rng(0)
-
-        def reset(self, *, seed=None, options=None):
-            if seed is not None:
-                self._end_rng = np.random.default_rng(10_007 + seed)
-            return self.env.reset(seed=seed, options=options)
-
-        def step(self, action):
-            next_obs, reward, terminated, truncated, info = self.env.step(action)
-            if not terminated and self._end_rng.random() < probability:
-                terminated, truncated = True, False
-            return next_obs, reward, terminated, truncated, info
-
-    return RandomTermination(env)
-
-
-def state_reward_env(env, seed: int = 0):
-    """Add a fixed reward in ``[-0.2, 0.2]`` for each state arrived in.
-
-    FrozenLake pays only at the goal, which a short time limit puts out of reach; with
-    all rewards 0 every Q-table is 0 and a replay could not tell right from wrong.
-    """
-    import gymnasium as gym
-
-    bonus = np.random.default_rng(seed).uniform(-0.2, 0.2, size=int(env.observation_space.n))
-
-    class StateReward(gym.Wrapper):
-        def step(self, action):
-            next_obs, reward, terminated, truncated, info = self.env.step(action)
-            reward = float(reward) + float(bonus[int(next_obs)])
-            return next_obs, reward, terminated, truncated, info
-
-    return StateReward(env)
-
-
-class RecordingPolicy:
-    """Wraps ``policy(q_values, rng)``; logs a copy of what it is shown and what it returns."""
-
-    def __init__(self, policy: Callable, recorder: Recorder, n_actions: int, name: str):
-        self.policy = policy
-        self.recorder = recorder
-        self.n_actions = n_actions
-        self.name = name
-
-    def __call__(self, q_values, rng):
-        shown = np.array(q_values, dtype=np.float64, copy=True)
-        if shown.shape != (self.n_actions,):
-            fail(f"{self.name} was called with q_values of shape {shown.shape}; pass the row "
-                 f"q[obs] of shape ({self.n_actions},)")
-        if not isinstance(rng, np.random.Generator):
-            fail(f"{self.name} was called with rng={rng!r}; pass the numpy Generator "
-                 "rng = np.random.default_rng(seed)")
-        action = self.policy(shown.copy(), rng)
-        self.recorder.events.append(("policy", shown, int(action)))
-        return action
+# The env and the policy a loop is run with log to one list, in the order things happen
+# (rlcourse.probes.RecordedLoop): ("reset", seed, obs), ("step", action, next_obs, reward,
+# terminated, truncated) and ("policy", q_values shown, action).
 
 
 @dataclass
@@ -548,7 +450,7 @@ class Episode:
     end: int
 
 
-def parse_log(recorder: Recorder, describe: str, n_steps: int,
+def parse_log(events: list, describe: str, n_steps: int,
               seed: int) -> tuple[list[Step], list[Episode]]:
     """Turn the event log into steps; fail where resets and steps break the contract.
 
@@ -563,7 +465,7 @@ def parse_log(recorder: Recorder, describe: str, n_steps: int,
     last = None             # the last boundary event: None, "reset" or "step"
     pending: list = []      # policy calls since the last boundary
     episode_return = 0.0
-    for event in recorder.events:
+    for event in events:
         kind = event[0]
         if kind == "policy":
             pending.append(event)
@@ -692,7 +594,8 @@ def _result_fields(result, describe: str, n_states: int, n_actions: int) -> dict
     fields = ("q", "visits", "episode_returns", "episode_ends")
     missing = [f for f in fields if not hasattr(result, f)]
     if missing:
-        fail(f"{describe} returned a {type(result).__name__} without {', '.join(missing)}: "
+        kind = getattr(result, "_type_name", type(result).__name__)
+        fail(f"{describe} returned a {kind} without {', '.join(missing)}: "
              "return TDResult(q=..., visits=..., episode_returns=..., episode_ends=...)")
     out = {f: np.asarray(getattr(result, f)) for f in fields}
     for name in ("q", "visits"):
@@ -735,33 +638,22 @@ class LoopCase:
 def run_loop(loop: Callable, case: LoopCase,
              sarsa: bool) -> tuple[dict, list[Step], list[Episode], str]:
     """Run the student's loop on a recorded env; return its result fields and the log."""
-    recorder = Recorder()
-    env = make_env(case.env_id, **case.env_kwargs)
-    if case.end_probability:
-        env = random_termination_env(env, case.end_probability)
-    if case.state_rewards:
-        env = state_reward_env(env, case.seed)
-    env = recording_env(env, recorder)
-    name = "policy" if sarsa else "behaviour"
     describe = case.label("sarsa" if sarsa else "q_learning")
+    env = make_env(case.env_id, **case.env_kwargs)
     n_states, n_actions = int(env.observation_space.n), int(env.action_space.n)
-    policy = RecordingPolicy(case.policy, recorder, n_actions, name)
-    omega = case.omega
-    try:
-        result = call(loop, env, case.n_steps, case.gamma, lambda n: float(n) ** -omega, policy,
-                      case.seed,
-                      describe=describe)
-    finally:
-        env.close()
-    fields = _result_fields(result, describe, n_states, n_actions)
-    steps, episodes = parse_log(recorder, describe, case.n_steps, case.seed)
+    env.close()
+    probe = RecordedLoop(loop, case.env_id, case.env_kwargs, case.n_steps, case.gamma,
+                         case.omega, case.policy, "policy" if sarsa else "behaviour", case.seed,
+                         case.end_probability, case.state_rewards)
+    answer = call(in_kernel(probe).run, describe=describe)
+    fields = _result_fields(answer["result"], describe, n_states, n_actions)
+    steps, episodes = parse_log(answer["events"], describe, case.n_steps, case.seed)
     return fields, steps, episodes, describe
 
 
 def check_policy_calls(steps: list[Step], sarsa: bool, describe: str) -> None:
     """Q-learning: one behaviour call before each step, its action taken. SARSA: a' once per
     step, taken next; one fresh call after each reset."""
-    name = "policy" if sarsa else "behaviour"
     for k, step in enumerate(steps):
         if not sarsa:
             if len(step.calls_before) != 1:
@@ -864,7 +756,7 @@ def check_reproducible(loop: Callable, case: LoopCase, sarsa: bool) -> None:
         env = make_env(case.env_id, **case.env_kwargs)
         describe = case.label("sarsa" if sarsa else "q_learning")
         try:
-            result = call(loop, env, case.n_steps, case.gamma, lambda n: float(n) ** -case.omega,
+            result = call(loop, env, case.n_steps, case.gamma, PowerStepSize(case.omega),
                           case.policy, seed, describe=describe)
         finally:
             env.close()
@@ -882,31 +774,17 @@ def check_reproducible(loop: Callable, case: LoopCase, sarsa: bool) -> None:
              "rng and the first reset with the seed you are given")
 
 
-def uniform_behaviour(q_values: np.ndarray, rng: np.random.Generator) -> int:
-    """The uniformly random behaviour policy."""
-    return int(rng.integers(q_values.shape[0]))
+uniform_behaviour = UniformBehaviour()
 
 
-def make_epsilon_greedy(epsilon: float) -> Callable:
+def make_epsilon_greedy(epsilon: float) -> ExploringPolicy:
     """An ε-greedy policy of the check's own, so loop checks don't depend on exercise (a)."""
-
-    def policy(q_values: np.ndarray, rng: np.random.Generator) -> int:
-        if rng.random() < epsilon:
-            return int(rng.integers(q_values.shape[0]))
-        return int(np.argmax(q_values))
-
-    return policy
+    return ExploringPolicy("epsilon", epsilon)
 
 
-def make_boltzmann(temperature: float) -> Callable:
+def make_boltzmann(temperature: float) -> ExploringPolicy:
     """A Boltzmann policy of the check's own."""
-
-    def policy(q_values: np.ndarray, rng: np.random.Generator) -> int:
-        logits = (q_values - q_values.max()) / temperature
-        probs = np.exp(logits)
-        return int(rng.choice(q_values.shape[0], p=probs / probs.sum()))
-
-    return policy
+    return ExploringPolicy("boltzmann", temperature)
 
 
 # The convergence test: Q-learning from a uniformly random behaviour policy on the slippery
@@ -931,9 +809,8 @@ def lake_gap(q_learning: Callable, seed: int, n_steps: int) -> tuple[float, floa
     describe = (f"q_learning(FrozenLake-v1, n_steps={n_steps}, gamma={LAKE_GAMMA}, "
                 f"step_size=1/n**{LAKE_OMEGA}, behaviour=uniform_random, seed={seed})")
     try:
-        result = call(q_learning, env, n_steps, LAKE_GAMMA,
-                      lambda n: float(n) ** -LAKE_OMEGA, uniform_behaviour, seed,
-                      describe=describe)
+        result = call(q_learning, env, n_steps, LAKE_GAMMA, PowerStepSize(LAKE_OMEGA),
+                      uniform_behaviour, seed, describe=describe)
     finally:
         env.close()
     fields = _result_fields(result, describe, mdp.n_states, mdp.n_actions)
@@ -1031,7 +908,7 @@ def run_cliff(loop: Callable, name: str, seed: int, n_steps: int = CLIFF_STEPS,
     describe = (f"{name}(CliffWalking-v1, n_steps={n_steps}, gamma=1.0, step_size={schedule}, "
                 f"epsilon_greedy({CLIFF_EPSILON}), seed={seed})")
     try:
-        result = call(loop, env, n_steps, 1.0, lambda n: alpha * float(n) ** -omega,
+        result = call(loop, env, n_steps, 1.0, PowerStepSize(omega, alpha),
                       make_epsilon_greedy(CLIFF_EPSILON), seed, describe=describe)
     finally:
         env.close()

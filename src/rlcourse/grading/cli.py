@@ -122,11 +122,9 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
         _read_regular,
         not_a_regular_file,
         refused_error,
-        require_bridge_ready,
     )
 
     lab = find_lab(lab)
-    require_bridge_ready(lab)
     out = Path(out).resolve()
     limits = limits or Limits()
     # One more worker than cores: each submission alternates between its kernel and the

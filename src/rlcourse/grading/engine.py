@@ -71,18 +71,6 @@ def find_lab(lab: str, root: Path = REPO) -> str:
     return matches[0]
 
 
-def require_bridge_ready(lab: str) -> None:
-    """Refuse a lab whose checks cannot run outside the student's kernel yet."""
-    import importlib
-
-    module = importlib.import_module(f"rlcourse.checks.{lab.split('_')[0]}")
-    if not getattr(module, "BRIDGE_READY", True):
-        raise ValueError(
-            f"{lab}'s checks cannot yet run outside the student's kernel, so rlcourse-grade "
-            f"would grade it wrongly; grade it with nbgrader for now: cd autograder && "
-            f"nbgrader autograde {lab}")
-
-
 def parse_checks(source: str) -> list[CheckCall]:
     """The check calls of a graded test cell, hidden ones included, in order."""
     calls = []
@@ -178,6 +166,7 @@ _NAMES = [
     ("rlcourse.checks", "reaches for the course's checks"),
     ("rlcourse.grading", "reaches for the course's checks"),
     ("rlcourse.bridge", "reaches for the course's checks"),
+    ("rlcourse.probes", "reaches for the course's checks"),
     ("_rlcourse_hidden", "reaches for the course's checks"),
 ]
 _FRAME_ATTRS = {"f_back", "f_globals", "f_locals", "f_builtins", "tb_frame", "gi_frame",
@@ -440,7 +429,6 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
 
     started = time.monotonic()
     lab = find_lab(lab, root)
-    require_bridge_ready(lab)
     source_nb = json.loads((root / "solutions" / lab / f"{lab}.ipynb").read_text())
     graded_cells = [c for c in source_nb["cells"] if _nbgrader(c).get("grade")]
     max_score = sum(float(_nbgrader(c).get("points", 0)) for c in graded_cells)
