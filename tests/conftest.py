@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import sys
@@ -138,14 +139,42 @@ def student_functions(namespace: dict, arg_names, mode: str) -> tuple:
     return tuple(bridge.function(a) for a in arg_names)
 
 
+@functools.cache
+def check_calls(lab: str) -> dict[str, list]:
+    """``{graded test cell: [CheckCall, ...]}``, read from the solution notebook: which checks
+    each exercise runs, with the names of the student's definitions each takes."""
+    from rlcourse.grading.engine import parse_checks
+
+    out = {}
+    for grade_id, cell in cells_by_grade_id(solution_path(lab)).items():
+        nbgrader = cell["metadata"]["nbgrader"]
+        if nbgrader.get("grade") and not nbgrader.get("solution"):
+            out[grade_id] = parse_checks(cell_source(cell))
+    return out
+
+
+@functools.cache
+def check_args(lab: str) -> dict[str, tuple[str, ...]]:
+    """``{check name: the student's definitions it takes}``, from the solution notebook."""
+    out = {}
+    for calls in check_calls(lab).values():
+        for c in calls:
+            previous = out.setdefault(c.name, tuple(c.args))
+            assert previous == tuple(c.args), f"{c.name} is called with {previous} and {c.args}"
+    return out
+
+
 def mutant_first_failure(lab: str, mutant, seed: int, mode: str = "direct"):
-    """The first failing verdict (visible, then hidden) of a mutant's checks, or None."""
+    """The first failing verdict of the checks of a mutant's test cell (each check visible,
+    then hidden, in the order the cell calls them), or None."""
     from rlcourse.checks import run_check
 
     namespace = mutant_namespace(lab, mutant)
-    for name, args in mutant.checks:
+    names = list(dict.fromkeys(c.name for c in check_calls(lab)[mutant.test_cell]))
+    args = check_args(lab)
+    for name in names:
         for hidden in (False, True):
-            verdict = run_check(name, *student_functions(namespace, args, mode), seed=seed,
+            verdict = run_check(name, *student_functions(namespace, args[name], mode), seed=seed,
                                 hidden=hidden)
             if not verdict.passed:
                 return verdict

@@ -1,75 +1,15 @@
-"""Lab 01's checks: the reference passes for many seeds, every known mistake fails by name."""
+"""Lab 01's checks, beyond what tests/test_checks.py tests for every lab: how a check
+reports in a notebook, and how unknown or unavailable checks are named."""
 
 from __future__ import annotations
 
 import pytest
 
-from rlcourse.checks import CheckError, check, names, run_check
+from rlcourse.checks import CheckError, check, run_check
 from rlcourse.reference import lab01_mdps as reference
-from tests.conftest import mutant_first_failure, mutant_namespace, student_functions
+from tests.conftest import mutant_namespace
 from tests.mutants.lab01 import MUTANTS
 
-LAB = "lab01_mdps"
-CHECKS = {
-    "lab01.rollout": (reference.rollout,),
-    "lab01.estimate_return": (reference.estimate_return,),
-    "lab01.categorical": (reference.Categorical,),
-    "lab01.diag_gaussian": (reference.DiagGaussian,),
-    "lab01.cem": (reference.cross_entropy_method,),
-}
-SEEDS = range(20)
-
-
-def test_every_registered_check_is_exercised_here():
-    assert names("lab01") == sorted(CHECKS)
-    assert names("lab01", hidden=True) == sorted(CHECKS)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(CHECKS))
-def test_reference_passes_for_20_seeds(name, hidden):
-    for seed in SEEDS:
-        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-        assert verdict.n_cases > 0
-
-
-ARG_NAMES = {"lab01.rollout": ("rollout",), "lab01.estimate_return": ("estimate_return",),
-             "lab01.categorical": ("Categorical",), "lab01.diag_gaussian": ("DiagGaussian",),
-             "lab01.cem": ("cross_entropy_method",)}
-
-
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(CHECKS))
-def test_reference_passes_through_the_grader_bridge(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in (0, 1):
-        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-
-
-def first_failure(mutant, seed: int, mode: str = "direct"):
-    return mutant_first_failure(LAB, mutant, seed, mode)
-
-
-def test_catalogue_has_at_least_three_mistakes_per_exercise():
-    per_test_cell = {}
-    for mutant in MUTANTS:
-        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
-    assert set(per_test_cell) == {"check_rollout", "check_estimate_return",
-                                  "check_distributions", "check_cem"}
-    assert min(per_test_cell.values()) >= 3, per_test_cell
-
-
-@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
-                                            (0, "bridge")])
-@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
-    verdict = first_failure(mutant, seed, mode)
-    assert verdict is not None, f"no check caught: {mutant.name}"
-    assert mutant.message in verdict.message, verdict.message
 
 
 def test_check_prints_a_tick_on_success(capsys):

@@ -1,5 +1,5 @@
-"""Lab 02's checks: the reference passes for many seeds, directly and through the grader's
-bridge, and every known mistake fails by name in both modes."""
+"""Lab 02's checks, beyond what tests/test_checks.py tests for every lab: the objectives'
+closed-form gradients against autograd and enumeration, and correct variants that pass."""
 
 from __future__ import annotations
 
@@ -8,74 +8,9 @@ import pytest
 import torch
 
 from rlcourse.bridge import LoopbackBridge
-from rlcourse.checks import names, run_check
+from rlcourse.checks import run_check
 from rlcourse.checks.lab02 import Cosine, Linear, Quadratic, RewardTable, Step, tail_probability
-from rlcourse.reference import lab02_score_function as reference
-from tests.conftest import mutant_first_failure, student_functions
-from tests.mutants.lab02 import MUTANTS
 
-LAB = "lab02_score_function"
-
-ARG_NAMES = {
-    "lab02.gaussian_score": ("gaussian_score",),
-    "lab02.categorical_score": ("categorical_score",),
-    "lab02.sf_gradient_gaussian": ("sf_gradient_gaussian",),
-    "lab02.sf_gradient_categorical": ("sf_gradient_categorical",),
-    "lab02.pathwise_gradient": ("pathwise_gradient",),
-    "lab02.surrogate_gradient": ("surrogate_gradient",),
-    "lab02.step_gradient": ("step_gradient",),
-    "lab02.is_surrogate": ("is_surrogate",),
-}
-SEEDS = range(20)
-
-
-def test_every_registered_check_is_exercised_here():
-    assert names("lab02") == sorted(ARG_NAMES)
-    assert names("lab02", hidden=True) == sorted(ARG_NAMES)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(ARG_NAMES))
-def test_reference_passes_for_20_seeds(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in SEEDS:
-        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "direct"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-        assert verdict.n_cases > 0
-
-
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(ARG_NAMES))
-def test_reference_passes_through_the_grader_bridge(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in (0, 1):
-        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-
-
-def first_failure(mutant, seed: int, mode: str = "direct"):
-    return mutant_first_failure(LAB, mutant, seed, mode)
-
-
-def test_catalogue_has_at_least_three_mistakes_per_exercise():
-    per_test_cell: dict[str, int] = {}
-    for mutant in MUTANTS:
-        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
-    assert set(per_test_cell) == {"check_scores", "check_sf_gradients", "check_pathwise",
-                                  "check_step", "check_is_surrogate"}
-    assert min(per_test_cell.values()) >= 3, per_test_cell
-
-
-@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
-                                            (0, "bridge")])
-@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
-    verdict = first_failure(mutant, seed, mode)
-    assert verdict is not None, f"no check caught: {mutant.name}"
-    assert mutant.message in verdict.message, verdict.message
 
 
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():

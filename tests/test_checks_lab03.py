@@ -1,12 +1,12 @@
-"""Lab 03's checks: the reference passes for many seeds, directly and through the grader's
-bridge, and every known mistake fails by name in both modes."""
+"""Lab 03's checks, beyond what tests/test_checks.py tests for every lab: the exact policy
+gradient against finite differences and Monte Carlo, batches, and the variance ordering."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rlcourse.checks import names, run_check
+from rlcourse.checks import run_check
 from rlcourse.mdp import (
     TabularMDP,
     exact_policy_gradient,
@@ -17,82 +17,7 @@ from rlcourse.mdp import (
     tiny_mdp,
 )
 from rlcourse.reference import lab03_policy_gradients as reference
-from tests.conftest import mutant_first_failure, student_functions
-from tests.mutants.lab03 import MUTANTS
 
-LAB = "lab03_policy_gradients"
-
-ARG_NAMES = {
-    "lab03.trajectory_score": ("trajectory_score",),
-    "lab03.tabular_pg_estimate": ("tabular_pg_estimate",),
-    "lab03.total_return": ("total_return",),
-    "lab03.reward_to_go": ("reward_to_go",),
-    "lab03.pg_loss": ("pg_loss",),
-    "lab03.time_baseline": ("time_baseline",),
-    "lab03.state_baseline": ("state_baseline",),
-    "lab03.td_residuals": ("td_residuals",),
-    "lab03.kstep_advantages": ("kstep_advantages",),
-    "lab03.gae": ("gae",),
-    "lab03.collect_batch": ("collect_batch",),
-    "lab03.vpg": ("vpg",),
-}
-SEEDS = range(20)
-# The VPG check trains for 20k steps (a few seconds): 20 seeds of it are in its own test.
-FAST_CHECKS = sorted(n for n in ARG_NAMES if n != "lab03.vpg")
-
-
-def test_every_registered_check_is_exercised_here():
-    assert names("lab03") == sorted(ARG_NAMES)
-    assert names("lab03", hidden=True) == sorted(ARG_NAMES)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", FAST_CHECKS)
-def test_reference_passes_for_20_seeds(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in SEEDS:
-        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "direct"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-        assert verdict.n_cases > 0
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("seed", SEEDS)
-def test_reference_vpg_passes_for_20_seeds(seed, hidden):
-    verdict = run_check("lab03.vpg", reference.vpg, seed=seed, hidden=hidden)
-    assert verdict.passed, f"seed {seed}: {verdict.message}"
-
-
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(ARG_NAMES))
-def test_reference_passes_through_the_grader_bridge(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in (0, 1) if name != "lab03.vpg" else (0,):
-        verdict = run_check(name, *student_functions(namespace, ARG_NAMES[name], "bridge"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-
-
-def test_catalogue_has_at_least_three_mistakes_per_exercise():
-    per_test_cell: dict[str, int] = {}
-    for mutant in MUTANTS:
-        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
-    assert set(per_test_cell) == {"check_score", "check_returns", "check_pg_loss",
-                                  "check_baselines", "check_advantages", "check_collect_batch",
-                                  "check_vpg"}
-    assert min(per_test_cell.values()) >= 3, per_test_cell
-
-
-@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
-                                            (0, "bridge")])
-@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
-    verdict = mutant_first_failure(LAB, mutant, seed, mode)
-    assert verdict is not None, f"no check caught: {mutant.name}"
-    assert mutant.message in verdict.message, verdict.message
 
 
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():

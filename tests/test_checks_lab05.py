@@ -1,7 +1,5 @@
-"""Lab 05's checks: the reference passes for many seeds, every known mistake fails by name.
-
-The reference also agrees with closed forms, the checks' independent oracles and the textbook.
-"""
+"""Lab 05's checks, beyond what tests/test_checks.py tests for every lab: the reference
+against closed forms, the checks' independent oracles, the textbook and pymdptoolbox."""
 
 from __future__ import annotations
 
@@ -9,73 +7,10 @@ import numpy as np
 import pytest
 
 from rlcourse.checks import lab05 as checks
-from rlcourse.checks import names, run_check
+from rlcourse.checks import run_check
 from rlcourse.mdp import TabularMDP
 from rlcourse.reference import lab05_bellman as reference
-from tests.conftest import mutant_first_failure, student_functions
-from tests.mutants.lab05 import MUTANTS
 
-LAB = "lab05_bellman"
-CHECKS = {
-    "lab05.q_from_v": (reference.q_from_v,),
-    "lab05.v_from_q": (reference.v_from_q,),
-    "lab05.advantage": (reference.advantage,),
-    "lab05.backup_pi": (reference.backup_pi,),
-    "lab05.backup_opt": (reference.backup_opt,),
-    "lab05.greedy": (reference.greedy,),
-    "lab05.evaluate_exact": (reference.evaluate_exact,),
-    "lab05.evaluate_iterative": (reference.evaluate_iterative,),
-    "lab05.value_iteration": (reference.value_iteration,),
-    "lab05.policy_iteration": (reference.policy_iteration,),
-}
-SEEDS = range(20)
-
-
-def test_every_registered_check_is_exercised_here():
-    assert names("lab05") == sorted(CHECKS)
-    assert names("lab05", hidden=True) == sorted(CHECKS)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(CHECKS))
-def test_reference_passes_for_20_seeds(name, hidden):
-    for seed in SEEDS:
-        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-        assert verdict.n_cases > 0
-
-
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(CHECKS))
-def test_reference_passes_through_the_grader_bridge(name, hidden):
-    namespace = dict(vars(reference))
-    for seed in (0, 1):
-        verdict = run_check(name, *student_functions(namespace, (name.split(".")[1],), "bridge"),
-                            seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-
-
-def first_failure(mutant, seed: int, mode: str = "direct"):
-    return mutant_first_failure(LAB, mutant, seed, mode)
-
-
-def test_catalogue_has_at_least_three_mistakes_per_exercise():
-    per_test_cell = {}
-    for mutant in MUTANTS:
-        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
-    assert set(per_test_cell) == {"check_relations", "check_backups", "check_evaluation",
-                                  "check_value_iteration", "check_policy_iteration"}
-    assert min(per_test_cell.values()) >= 3, per_test_cell
-
-
-@pytest.mark.parametrize(("seed", "mode"), [(0, "direct"), (1, "direct"), (2, "direct"),
-                                            (0, "bridge")])
-@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed, mode):
-    verdict = first_failure(mutant, seed, mode)
-    assert verdict is not None, f"no check caught: {mutant.name}"
-    assert mutant.message in verdict.message, verdict.message
 
 
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():

@@ -1,11 +1,12 @@
-"""Lab 06's checks: the reference passes for many seeds, every known mistake fails by name."""
+"""Lab 06's checks, beyond what tests/test_checks.py tests for every lab: the oracles the
+checks lean on (value iteration, the replay of a logged run) and the updates' edge cases."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from rlcourse.checks import names, run_check
+from rlcourse.checks import run_check
 from rlcourse.checks.lab06 import (
     Rule,
     make_env,
@@ -17,55 +18,7 @@ from rlcourse.checks.lab06 import (
 from rlcourse.mdp import TabularMDP
 from rlcourse.probes import RecordEvents
 from rlcourse.reference import lab06_sampled_backups as reference
-from tests.conftest import mutant_first_failure
-from tests.mutants.lab06 import MUTANTS
 
-LAB = "lab06_sampled_backups"
-CHECKS = {
-    "lab06.epsilon_greedy": (reference.epsilon_greedy,),
-    "lab06.boltzmann": (reference.boltzmann_probs, reference.boltzmann),
-    "lab06.q_learning_update": (reference.q_learning_update,),
-    "lab06.sarsa_update": (reference.sarsa_update,),
-    "lab06.q_learning": (reference.q_learning,),
-    "lab06.sarsa": (reference.sarsa,),
-}
-SEEDS = range(20)
-
-
-def test_every_registered_check_is_exercised_here():
-    assert names("lab06") == sorted(CHECKS)
-    assert names("lab06", hidden=True) == sorted(CHECKS)
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("hidden", [False, True], ids=["visible", "hidden"])
-@pytest.mark.parametrize("name", sorted(CHECKS))
-def test_reference_passes_for_20_seeds(name, hidden):
-    for seed in SEEDS:
-        verdict = run_check(name, *CHECKS[name], seed=seed, hidden=hidden)
-        assert verdict.passed, f"seed {seed}: {verdict.message}"
-        assert verdict.n_cases > 0
-
-
-def first_failure(mutant, seed: int, mode: str = "direct"):
-    return mutant_first_failure(LAB, mutant, seed, mode)
-
-
-def test_catalogue_has_at_least_three_mistakes_per_exercise():
-    per_test_cell = {}
-    for mutant in MUTANTS:
-        per_test_cell[mutant.test_cell] = per_test_cell.get(mutant.test_cell, 0) + 1
-    assert set(per_test_cell) == {"check_exploration", "check_updates", "check_q_learning",
-                                  "check_sarsa"}
-    assert min(per_test_cell.values()) >= 3, per_test_cell
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_mutant_fails_with_a_message_that_names_the_mistake(mutant, seed):
-    verdict = first_failure(mutant, seed)
-    assert verdict is not None, f"no check caught: {mutant.name}"
-    assert mutant.message in verdict.message, verdict.message
 
 
 # --- the oracles the checks lean on -------------------------------------------------------------

@@ -15,15 +15,14 @@ class Mutant:
         name: what the mistake is.
         cell: the ``grade_id`` of the solution cell edited.
         edits: ``(old, new)`` replacements; each ``old`` must occur in the reference cell.
-        checks: the check names (``labNN.x``) of the exercise, with the names of the student's
-            definitions they take.
         message: a phrase the failing check's message must contain.
-        test_cell: the ``grade_id`` of the graded test cell that must lose its points.
+        test_cell: the ``grade_id`` of the graded test cell (the exercise) that must lose its
+            points. The checks it runs, and the student's definitions each takes, are read
+            from that cell of the solution notebook.
     """
 
     name: str
     cell: str
     edits: tuple[tuple[str, str], ...]
-    checks: tuple[tuple[str, tuple[str, ...]], ...]
     message: str
     test_cell: str

@@ -1,9 +1,11 @@
 """Catalogue of common mistakes in lab 01, each as an edit of the reference solution cell.
 
 A mutant names the solution cell it edits (its nbgrader ``grade_id``), the exact text it
-replaces, the checks of its exercise, and a phrase the failure message must contain, so a
-student who makes that mistake is told what it is. ``tests/test_checks_lab01.py`` runs the
-checks on each mutant directly; ``tests/test_grading.py`` grades each one with nbgrader.
+replaces, the graded test cell of its exercise, and a phrase the failure message must
+contain, so a student who makes that mistake is told what it is. The checks it must fail
+are the ones that test cell calls in the solution notebook. ``tests/test_checks.py`` runs
+them on each mutant, directly and through the grader's bridge; ``tests/test_grading.py``
+grades each one with ``rlcourse-grade``.
 """
 
 from __future__ import annotations
@@ -12,10 +14,6 @@ from tests.mutants import Mutant
 
 __all__ = ["MUTANTS", "Mutant"]
 
-ROLLOUT = (("lab01.rollout", ("rollout",)),)
-ESTIMATE = (("lab01.estimate_return", ("estimate_return",)),)
-DISTRIBUTIONS = (("lab01.categorical", ("Categorical",)), ("lab01.diag_gaussian", ("DiagGaussian",)))
-CEM = (("lab01.cem", ("cross_entropy_method",)),)
 
 MUTANTS = [
     # (a) rollout
@@ -25,110 +23,110 @@ MUTANTS = [
         (("for t in range(max_steps):", "for t in range(10**9):"),
          ("truncated = (truncated or t == max_steps - 1) and not terminated",
           "truncated = truncated and not terminated")),
-        ROLLOUT, "must stop at `truncated` too", "check_rollout"),
+        "must stop at `truncated` too", "check_rollout"),
     Mutant(
         "marks a time limit as a termination (done = terminated or truncated)",
         "rollout",
         (("terminated_flags.append(bool(terminated))\n        truncated_flags.append(bool(truncated))",
           "terminated_flags.append(bool(terminated or truncated))\n        truncated_flags.append(False)"),),
-        ROLLOUT, "never set it for a time limit", "check_rollout"),
+        "never set it for a time limit", "check_rollout"),
     Mutant(
         "resets without the seed",
         "rollout",
         (("obs, _ = env.reset(seed=seed)", "obs, _ = env.reset()"),),
-        ROLLOUT, "Reset with the seed you are given", "check_rollout"),
+        "Reset with the seed you are given", "check_rollout"),
     Mutant(
         "records only the observations after each step, losing obs[0]",
         "rollout",
         (("observations, actions, rewards = [obs], [], []", "observations, actions, rewards = [], [], []"),),
-        ROLLOUT, "T + 1", "check_rollout"),
+        "T + 1", "check_rollout"),
     Mutant(
         "leaves the last reward out of total_reward",
         "rollout",
         (("total_reward=float(np.sum(rewards))", "total_reward=float(np.sum(rewards[:-1]))"),),
-        ROLLOUT, "total_reward is", "check_rollout"),
+        "total_reward is", "check_rollout"),
     # (b) estimate_return
     Mutant(
         "reports the standard deviation of the returns as the standard error",
         "estimate_return",
         (("returns.std(ddof=1) / np.sqrt(n_episodes)", "returns.std(ddof=1)"),),
-        ESTIMATE, "std / sqrt(n_episodes)", "check_estimate_return"),
+        "std / sqrt(n_episodes)", "check_estimate_return"),
     Mutant(
         "runs every episode with the same seed",
         "estimate_return",
         (("max_steps, seed + i).total_reward", "max_steps, seed).total_reward"),),
-        ESTIMATE, "episode i must use seed + i", "check_estimate_return"),
+        "episode i must use seed + i", "check_estimate_return"),
     Mutant(
         "averages per-step rewards instead of episode returns",
         "estimate_return",
         (("max_steps, seed + i).total_reward", "max_steps, seed + i).rewards.mean()"),),
-        ESTIMATE, "not the per-step rewards", "check_estimate_return"),
+        "not the per-step rewards", "check_estimate_return"),
     Mutant(
         "runs one episode too few",
         "estimate_return",
         (("for i in range(n_episodes)])", "for i in range(n_episodes - 1)])"),),
-        ESTIMATE, "it should run exactly 5 episodes", "check_estimate_return"),
+        "it should run exactly 5 episodes", "check_estimate_return"),
     # (c) distributions
     Mutant(
         "uses the raw logits as log-probabilities",
         "distributions",
         (("self.log_probs = logits - torch.logsumexp(logits, dim=-1, keepdim=True)",
           "self.log_probs = logits"),),
-        DISTRIBUTIONS, "logits[a] - logsumexp(logits)", "check_distributions"),
+        "logits[a] - logsumexp(logits)", "check_distributions"),
     Mutant(
         "exponentiates before normalizing, overflowing on large logits",
         "distributions",
         (("self.log_probs = logits - torch.logsumexp(logits, dim=-1, keepdim=True)",
           "self.log_probs = torch.log(logits.exp() / logits.exp().sum(-1, keepdim=True))"),),
-        DISTRIBUTIONS, "is not finite", "check_distributions"),
+        "is not finite", "check_distributions"),
     Mutant(
         "samples by argmax",
         "distributions",
         (("draws = torch.multinomial(flat, 1, generator=generator)",
           "draws = flat.argmax(-1, keepdim=True)"),),
-        DISTRIBUTIONS, "Taking the argmax is greedy", "check_distributions"),
+        "Taking the argmax is greedy", "check_distributions"),
     Mutant(
         "detaches the log-probabilities from the graph",
         "distributions",
         (("return self.log_probs.gather(-1, index).squeeze(-1)",
           "return self.log_probs.detach().gather(-1, index).squeeze(-1)"),),
-        DISTRIBUTIONS, "no gradient path", "check_distributions"),
+        "no gradient path", "check_distributions"),
     Mutant(
         "drops the -log sigma term of the Gaussian log-density",
         "distributions",
         (("per_dim = -0.5 * z**2 - self.log_std - 0.5 * np.log(2 * np.pi)",
           "per_dim = -0.5 * z**2 - 0.5 * np.log(2 * np.pi)"),),
-        DISTRIBUTIONS, "log_prob(actions) is wrong", "check_distributions"),
+        "log_prob(actions) is wrong", "check_distributions"),
     Mutant(
         "averages the Gaussian log-density over action dimensions instead of summing",
         "distributions",
         (("return per_dim.sum(-1)", "return per_dim.mean(-1)"),),
-        DISTRIBUTIONS, "summed over the action dimensions", "check_distributions"),
+        "summed over the action dimensions", "check_distributions"),
     Mutant(
         "leaves the constant out of the Gaussian entropy",
         "distributions",
         (("per_dim = self.log_std + 0.5 * np.log(2 * np.pi * np.e)", "per_dim = self.log_std"),),
-        DISTRIBUTIONS, "entropy() is wrong", "check_distributions"),
+        "entropy() is wrong", "check_distributions"),
     # (d) cross-entropy method
     Mutant(
         "keeps the lowest scores as the elite",
         "cem",
         (('elite = np.argsort(scores, kind="stable")[-n_elite:]',
           'elite = np.argsort(scores, kind="stable")[:n_elite]'),),
-        CEM, "the elite must be the highest scores", "check_cem"),
+        "the elite must be the highest scores", "check_cem"),
     Mutant(
         "never refits the standard deviation",
         "cem",
         (("std = thetas[elite].std(axis=0) + extra_std", "std = std + extra_std"),),
-        CEM, "std never changed", "check_cem"),
+        "std never changed", "check_cem"),
     Mutant(
         "refits the mean to the whole population",
         "cem",
         (("mean = thetas[elite].mean(axis=0)", "mean = thetas.mean(axis=0)"),),
-        CEM, "within 0.05 of c", "check_cem"),
+        "within 0.05 of c", "check_cem"),
     Mutant(
         "draws from an unseeded generator",
         "cem",
         (("rng = np.random.default_rng(seed)", "rng = np.random.default_rng()"),),
-        CEM, "different results for the same seed", "check_cem"),
+        "different results for the same seed", "check_cem"),
 ]

@@ -1,22 +1,15 @@
 """Catalogue of common mistakes in lab 02, each as an edit of the reference solution cell.
 
 See ``tests/mutants/lab01.py`` for what a :class:`Mutant` holds.
-``tests/test_checks_lab02.py`` runs the checks on each mutant directly and through the
-grader's bridge; ``tests/test_grading.py`` grades each one with nbgrader.
+``tests/test_checks.py`` runs the checks of each mutant's test cell on it, directly and
+through the grader's bridge; ``tests/test_grading.py`` grades each one with
+``rlcourse-grade``.
 """
 
 from __future__ import annotations
 
 from tests.mutants import Mutant
 
-SCORES = (("lab02.gaussian_score", ("gaussian_score",)),
-          ("lab02.categorical_score", ("categorical_score",)))
-SF = (("lab02.sf_gradient_gaussian", ("sf_gradient_gaussian",)),
-      ("lab02.sf_gradient_categorical", ("sf_gradient_categorical",)))
-TORCH = (("lab02.pathwise_gradient", ("pathwise_gradient",)),
-         ("lab02.surrogate_gradient", ("surrogate_gradient",)))
-STEP = (("lab02.step_gradient", ("step_gradient",)),)
-IS = (("lab02.is_surrogate", ("is_surrogate",)),)
 
 MUTANTS = [
     # (a) scores
@@ -24,12 +17,12 @@ MUTANTS = [
         "log-std score missing the chain rule (d/dsigma instead of d/dlog sigma)",
         "gaussian_score",
         (("score_log_std = z**2 - 1 ", "score_log_std = (z**2 - 1) / std "),),
-        SCORES, "(the chain rule)", "check_scores"),
+        "(the chain rule)", "check_scores"),
     Mutant(
         "mean score with the wrong sign",
         "gaussian_score",
         (("score_mean = z / std ", "score_mean = -z / std "),),
-        SCORES, "score_mean has the wrong sign", "check_scores"),
+        "score_mean has the wrong sign", "check_scores"),
     Mutant(
         "forgets the log: returns grad p instead of grad log p",
         "gaussian_score",
@@ -37,34 +30,34 @@ MUTANTS = [
           "    density = np.exp(-0.5 * z**2 - log_std - 0.5 * np.log(2 * np.pi))"
           ".prod(-1, keepdims=True)\n"
           "    return density * score_mean, density * score_log_std"),),
-        SCORES, "that is grad p(x), not grad log p(x)", "check_scores"),
+        "that is grad p(x), not grad log p(x)", "check_scores"),
     Mutant(
         "categorical score without the log-sum-exp term (onehot only)",
         "categorical_score",
         (("return onehot - probs", "return onehot"),),
-        SCORES, "the log-sum-exp contributes -softmax(logits)", "check_scores"),
+        "the log-sum-exp contributes -softmax(logits)", "check_scores"),
     Mutant(
         "categorical score with the wrong sign (softmax - onehot)",
         "categorical_score",
         (("return onehot - probs", "return probs - onehot"),),
-        SCORES, "it has the wrong sign", "check_scores"),
+        "it has the wrong sign", "check_scores"),
     Mutant(
         "softmax without subtracting the max, overflowing on large logits",
         "categorical_score",
         (("shifted = logits - logits.max(axis=-1, keepdims=True)", "shifted = logits"),),
-        SCORES, "is not finite", "check_scores"),
+        "is not finite", "check_scores"),
     # (b) score-function estimates
     Mutant(
         "reuses one sample for all n terms",
         "sf_gradient_gaussian",
         (("std * rng.standard_normal((n_samples, mean.shape[0]))",
           "std * rng.standard_normal((1, mean.shape[0])).repeat(n_samples, axis=0)"),),
-        SF, "reusing one sample", "check_sf_gradients"),
+        "reusing one sample", "check_sf_gradients"),
     Mutant(
         "samples with std = log_std (forgets the exp)",
         "sf_gradient_gaussian",
         (("std = np.exp(log_std)", "std = log_std"),),
-        SF, "std exp(log_std)", "check_sf_gradients"),
+        "std exp(log_std)", "check_sf_gradients"),
     Mutant(
         "sums the per-sample terms instead of averaging",
         "sf_gradient_gaussian",
@@ -72,51 +65,51 @@ MUTANTS = [
           "(f_values[:, None] * score_mean).sum(axis=0)"),
          ("(f_values[:, None] * score_log_std).mean(axis=0)",
           "(f_values[:, None] * score_log_std).sum(axis=0)")),
-        SF, "you summed the per-sample terms", "check_sf_gradients"),
+        "you summed the per-sample terms", "check_sf_gradients"),
     Mutant(
         "averages over the wrong axis",
         "sf_gradient_categorical",
         (("(f_values[:, None] * scores).mean(axis=0)",
           "(f_values[:, None] * scores).mean(axis=1)"),),
-        SF, "you averaged over the wrong axis", "check_sf_gradients"),
+        "you averaged over the wrong axis", "check_sf_gradients"),
     Mutant(
         "draws actions uniformly instead of from softmax(logits)",
         "sf_gradient_categorical",
         (("size=n_samples, p=probs)", "size=n_samples)"),),
-        SF, "draw actions from pi = softmax(logits)", "check_sf_gradients"),
+        "draw actions from pi = softmax(logits)", "check_sf_gradients"),
     # (c) pathwise and surrogate gradients
     Mutant(
         "detaches the noise scale, cutting log_std out of the graph",
         "pathwise_gradient",
         (("x = mean + log_std.exp() * eps ", "x = mean + log_std.exp().detach() * eps "),),
-        TORCH, "no gradient path", "check_pathwise"),
+        "no gradient path", "check_pathwise"),
     Mutant(
         "pathwise samples with std = log_std (forgets the exp)",
         "pathwise_gradient",
         (("x = mean + log_std.exp() * eps ", "x = mean + log_std * eps "),),
-        TORCH, "std exp(log_std)", "check_pathwise"),
+        "std exp(log_std)", "check_pathwise"),
     Mutant(
         "pathwise reuses one noise draw for all samples",
         "pathwise_gradient",
         (("eps = torch.randn((n_samples, mean.shape[0]), generator=generator, dtype=mean.dtype)",
           "eps = torch.randn((1, mean.shape[0]), generator=generator, dtype=mean.dtype)"
           ".expand(n_samples, -1)"),),
-        TORCH, "reusing one sample", "check_pathwise"),
+        "reusing one sample", "check_pathwise"),
     Mutant(
         "pathwise sums over samples instead of averaging",
         "pathwise_gradient",
         (("f(x).mean().backward()", "f(x).sum().backward()"),),
-        TORCH, "you summed the per-sample terms", "check_pathwise"),
+        "you summed the per-sample terms", "check_pathwise"),
     Mutant(
         "surrogate does not detach the samples (nor f(x))",
         "surrogate_gradient",
         (("x = (mean + log_std.exp() * eps).detach()", "x = mean + log_std.exp() * eps"),),
-        TORCH, "it differentiates through the samples", "check_pathwise"),
+        "it differentiates through the samples", "check_pathwise"),
     Mutant(
         "surrogate with the wrong sign (a loss to minimize)",
         "surrogate_gradient",
         (("surrogate = (f(x) * log_prob).mean()", "surrogate = -(f(x) * log_prob).mean()"),),
-        TORCH, "it has the wrong sign", "check_pathwise"),
+        "it has the wrong sign", "check_pathwise"),
     # (d) step
     Mutant(
         "estimates the step's gradient with the pathwise gradient",
@@ -128,48 +121,48 @@ MUTANTS = [
           "        torch.tensor([mean], dtype=torch.float64),\n"
           "        torch.tensor([log_std], dtype=torch.float64),\n"
           "        n_samples, torch.Generator().manual_seed(int(rng.integers(2**31)))))"),),
-        STEP, "pathwise gradient of a step", "check_step"),
+        "pathwise gradient of a step", "check_step"),
     Mutant(
         "exact log-std gradient missing the chain rule",
         "step_gradient",
         (("density * z]", "density * z / std]"),),
-        STEP, "(the chain rule)", "check_step"),
+        "(the chain rule)", "check_step"),
     Mutant(
         "exact gradient of P(x < c) instead of P(x > c)",
         "step_gradient",
         (("exact = np.array([density / std, density * z])",
           "exact = -np.array([density / std, density * z])"),),
-        STEP, "exact has the wrong sign", "check_step"),
+        "exact has the wrong sign", "check_step"),
     Mutant(
         "exact mean gradient uses phi(z) without the 1/sigma",
         "step_gradient",
         (("[density / std,", "[density,"),),
-        STEP, "the density of x at the threshold is phi(z) / sigma", "check_step"),
+        "the density of x at the threshold is phi(z) / sigma", "check_step"),
     # (e) importance-sampled surrogate
     Mutant(
         "builds the denominator from theta instead of theta_old",
         "is_surrogate",
         (("DiagGaussian(old_mean, old_log_std)", "DiagGaussian(mean, log_std)"),),
-        IS, "not from theta", "check_is_surrogate"),
+        "not from theta", "check_is_surrogate"),
     Mutant(
         "uses the log-ratio instead of the ratio",
         "is_surrogate",
         (("ratio = torch.exp(log_prob - log_prob_old)", "ratio = log_prob - log_prob_old"),),
-        IS, "you used the log-ratio", "check_is_surrogate"),
+        "you used the log-ratio", "check_is_surrogate"),
     Mutant(
         "inverts the ratio",
         "is_surrogate",
         (("torch.exp(log_prob - log_prob_old)", "torch.exp(log_prob_old - log_prob)"),),
-        IS, "You inverted the ratio", "check_is_surrogate"),
+        "You inverted the ratio", "check_is_surrogate"),
     Mutant(
         "detaches the ratio, leaving no gradient",
         "is_surrogate",
         (("ratio = torch.exp(log_prob - log_prob_old)",
           "ratio = torch.exp(log_prob - log_prob_old).detach()"),),
-        IS, "no gradient path", "check_is_surrogate"),
+        "no gradient path", "check_is_surrogate"),
     Mutant(
         "sums over samples instead of averaging",
         "is_surrogate",
         (("return (ratio * f_values).mean()", "return (ratio * f_values).sum()"),),
-        IS, "average over the samples, don't sum", "check_is_surrogate"),
+        "average over the samples, don't sum", "check_is_surrogate"),
 ]

@@ -1,21 +1,17 @@
 """Catalogue of common mistakes in lab 06, each as an edit of the reference solution cell.
 
 A mutant names the solution cell it edits (its nbgrader ``grade_id``), the exact text it
-replaces, the checks of its exercise, and a phrase the failure message must contain, so a
-student who makes that mistake is told what it is. ``tests/test_checks_lab06.py`` runs the
-checks on each mutant directly; ``tests/test_grading.py`` grades each one with nbgrader.
+replaces, the graded test cell of its exercise, and a phrase the failure message must
+contain, so a student who makes that mistake is told what it is. The checks it must fail
+are the ones that test cell calls in the solution notebook. ``tests/test_checks.py`` runs
+them on each mutant, directly and through the grader's bridge; ``tests/test_grading.py``
+grades each one with ``rlcourse-grade``.
 """
 
 from __future__ import annotations
 
 from tests.mutants import Mutant
 
-EXPLORATION = (("lab06.epsilon_greedy", ("epsilon_greedy",)),
-               ("lab06.boltzmann", ("boltzmann_probs", "boltzmann")))
-UPDATES = (("lab06.q_learning_update", ("q_learning_update",)),
-           ("lab06.sarsa_update", ("sarsa_update",)))
-Q_LEARNING = (("lab06.q_learning", ("q_learning",)),)
-SARSA = (("lab06.sarsa", ("sarsa",)),)
 
 MUTANTS = [
     # (a) exploration
@@ -25,47 +21,47 @@ MUTANTS = [
         (("        return int(rng.integers(q_values.shape[0]))\n",
           "        others = np.delete(np.arange(q_values.shape[0]), np.argmax(q_values))\n"
           "        return int(rng.choice(others))\n"),),
-        EXPLORATION, "never picks the greedy action when exploring", "check_exploration"),
+        "never picks the greedy action when exploring", "check_exploration"),
     Mutant(
         "ε-greedy explores with probability 1 − ε",
         "exploration",
         (("if rng.random() < epsilon:", "if rng.random() > epsilon:"),),
-        EXPLORATION, "explores with probability 1 - epsilon", "check_exploration"),
+        "explores with probability 1 - epsilon", "check_exploration"),
     Mutant(
         "ε-greedy draws from the global np.random instead of rng",
         "exploration",
         (("if rng.random() < epsilon:", "if np.random.random() < epsilon:"),),
-        EXPLORATION, "draw every random number from the rng you are given", "check_exploration"),
+        "draw every random number from the rng you are given", "check_exploration"),
     Mutant(
         "Boltzmann exponentiates without subtracting the max",
         "exploration",
         (("logits = (q_values - q_values.max()) / temperature",
           "logits = q_values / temperature"),),
-        EXPLORATION, "Subtract max(q_values) before exponentiating", "check_exploration"),
+        "Subtract max(q_values) before exponentiating", "check_exploration"),
     Mutant(
         "Boltzmann multiplies by the temperature",
         "exploration",
         (("logits = (q_values - q_values.max()) / temperature",
           "logits = (q_values - q_values.max()) * temperature"),),
-        EXPLORATION, "softmax(q * temperature)", "check_exploration"),
+        "softmax(q * temperature)", "check_exploration"),
     Mutant(
         "Boltzmann sampling takes the argmax",
         "exploration",
         (("return int(rng.choice(probs.shape[0], p=probs))", "return int(np.argmax(probs))"),),
-        EXPLORATION, "Taking the argmax is greedy", "check_exploration"),
+        "Taking the argmax is greedy", "check_exploration"),
     # (b) one-sample backups
     Mutant(
         "Q-learning bootstraps through terminated",
         "updates",
         (("td_target = reward + gamma * (1.0 - float(terminated)) * np.max(q[next_obs])",
           "td_target = reward + gamma * np.max(q[next_obs])"),),
-        UPDATES, "bootstraps through `terminated`", "check_updates"),
+        "bootstraps through `terminated`", "check_updates"),
     Mutant(
         "SARSA takes the max over next actions (that is Q-learning)",
         "updates",
         (("td_target = reward + gamma * (1.0 - float(terminated)) * q[next_obs, next_action]",
           "td_target = reward + gamma * (1.0 - float(terminated)) * np.max(q[next_obs])"),),
-        UPDATES, "that is Q-learning", "check_updates"),
+        "that is Q-learning", "check_updates"),
     Mutant(
         "Q-learning replaces Q(s, a) by the target, ignoring alpha",
         "updates",
@@ -73,7 +69,7 @@ MUTANTS = [
           "    return float(td_error)\n    ### END SOLUTION\n\n\ndef sarsa_update",
           "    td_error = td_target - q[obs, action]\n    q[obs, action] = td_target\n"
           "    return float(td_error)\n    ### END SOLUTION\n\n\ndef sarsa_update"),),
-        UPDATES, "ignoring the step size alpha", "check_updates"),
+        "ignoring the step size alpha", "check_updates"),
     Mutant(
         "SARSA returns the TD error with the wrong sign",
         "updates",
@@ -81,7 +77,7 @@ MUTANTS = [
           "    q[obs, action] += alpha * td_error\n    return float(td_error)",
           "q[next_obs, next_action]\n    td_error = td_target - q[obs, action]\n"
           "    q[obs, action] += alpha * td_error\n    return float(-td_error)"),),
-        UPDATES, "not the other way round", "check_updates"),
+        "not the other way round", "check_updates"),
     # (c) Q-learning loop
     Mutant(
         "Q-learning treats truncation as termination (no bootstrap on truncated)",
@@ -89,28 +85,28 @@ MUTANTS = [
         (("q_learning_update(q, obs, action, reward, next_obs, terminated, alpha, gamma)",
           "q_learning_update(q, obs, action, reward, next_obs, terminated or truncated, alpha, "
           "gamma)"),),
-        Q_LEARNING, "treats truncation as termination", "check_q_learning"),
+        "treats truncation as termination", "check_q_learning"),
     Mutant(
         "Q-learning never decays the step size",
         "q_learning",
         (("alpha = step_size(visits[obs, action])", "alpha = step_size(1)"),),
-        Q_LEARNING, "never decays the step size", "check_q_learning"),
+        "never decays the step size", "check_q_learning"),
     Mutant(
         "Q-learning counts steps globally for the step size",
         "q_learning",
         (("alpha = step_size(visits[obs, action])", "alpha = step_size(t + 1)"),),
-        Q_LEARNING, "counts steps globally", "check_q_learning"),
+        "counts steps globally", "check_q_learning"),
     Mutant(
         "Q-learning keeps stepping after an episode ends",
         "q_learning",
         (("            obs, _ = env.reset()\n        else:\n            obs = next_obs",
           "        obs = next_obs"),),
-        Q_LEARNING, "call env.reset() before the next step", "check_q_learning"),
+        "call env.reset() before the next step", "check_q_learning"),
     Mutant(
         "Q-learning forgets to move on to next_obs",
         "q_learning",
         (("        else:\n            obs = next_obs\n", "\n"),),
-        Q_LEARNING, "continue from next_obs", "check_q_learning"),
+        "continue from next_obs", "check_q_learning"),
     # (d) SARSA loop
     Mutant(
         "SARSA treats truncation as termination (no bootstrap on truncated)",
@@ -118,22 +114,22 @@ MUTANTS = [
         (("sarsa_update(q, obs, action, reward, next_obs, next_action, terminated, alpha, gamma)",
           "sarsa_update(q, obs, action, reward, next_obs, next_action, terminated or truncated, "
           "alpha, gamma)"),),
-        SARSA, "treats truncation as termination", "check_sarsa"),
+        "treats truncation as termination", "check_sarsa"),
     Mutant(
         "SARSA bootstraps from one action and takes another",
         "sarsa",
         (("            obs, action = next_obs, next_action",
           "            obs, action = next_obs, policy(q[next_obs], rng)"),),
-        SARSA, "take the action you bootstrapped from", "check_sarsa"),
+        "take the action you bootstrapped from", "check_sarsa"),
     Mutant(
         "SARSA loop uses the Q-learning update (the max)",
         "sarsa",
         (("sarsa_update(q, obs, action, reward, next_obs, next_action, terminated, alpha, gamma)",
           "q_learning_update(q, obs, action, reward, next_obs, terminated, alpha, gamma)"),),
-        SARSA, "which is Q-learning", "check_sarsa"),
+        "which is Q-learning", "check_sarsa"),
     Mutant(
         "SARSA never decays the step size",
         "sarsa",
         (("alpha = step_size(visits[obs, action])", "alpha = step_size(1)"),),
-        SARSA, "never decays the step size", "check_sarsa"),
+        "never decays the step size", "check_sarsa"),
 ]
