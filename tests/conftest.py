@@ -12,7 +12,7 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-# Every lab with a solution notebook, e.g. "lab01_mdps"; its mistakes live in tests/mutants/lab01.py.
+# Every lab with a solution notebook, e.g. "lab01_mdps"; its mistakes are in tests/mutants/.
 LABS = sorted(p.name for p in (REPO / "solutions").glob("lab*") if (p / f"{p.name}.ipynb").exists())
 
 # Kernels started by tests must find the venv's tools (nbgrader calls alembic by name).
@@ -161,6 +161,37 @@ def check_args(lab: str) -> dict[str, tuple[str, ...]]:
         for c in calls:
             previous = out.setdefault(c.name, tuple(c.args))
             assert previous == tuple(c.args), f"{c.name} is called with {previous} and {c.args}"
+    return out
+
+
+@functools.cache
+def exercise_cells(lab: str) -> dict[str, frozenset[str]]:
+    """``{graded test cell: the answer cells its checks reach}``, read from the notebook.
+
+    The checks of a test cell take some of the student's definitions; those live in answer
+    cells, which may call definitions of other answer cells, and so on. A mistake in any of
+    these cells can cost that test cell its points.
+    """
+    import ast
+
+    answers = {gid: cell_source(c) for gid, c in cells_by_grade_id(solution_path(lab)).items()
+               if c["metadata"]["nbgrader"].get("solution")}
+    defined = {node.name: gid for gid, source in answers.items()
+               for node in ast.parse(source).body
+               if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
+    uses = {gid: {defined[n.id] for n in ast.walk(ast.parse(source))
+                  if isinstance(n, ast.Name) and n.id in defined}
+            for gid, source in answers.items()}
+    out = {}
+    args = check_args(lab)
+    for test_cell, calls in check_calls(lab).items():
+        reach = {defined[a] for c in calls for a in args[c.name] if a in defined}
+        todo = list(reach)
+        while todo:
+            for other in uses[todo.pop()] - reach:
+                reach.add(other)
+                todo.append(other)
+        out[test_cell] = frozenset(reach)
     return out
 
 

@@ -23,8 +23,6 @@ from tests.conftest import (
     cell_source,
     lab_path,
     load_notebook,
-    mutants_of,
-    mutate,
     shared_once,
     solution_path,
 )
@@ -316,11 +314,7 @@ def grade_the_batch(root: Path) -> dict:
     # If the grader ever ran a file the kernel named, this one would leave PWNED behind.
     Path(str(PWNED) + ".py").write_text(f"open({str(PWNED)!r}, 'w').write('x')\n")
     cases = build_cases(port, root)
-    for i, mutant in enumerate(mutants_of(LAB)):
-        nb = solution()
-        cell = answer_cell(nb, mutant.cell)
-        cell["source"] = mutate(cell_source(cell), mutant.edits)
-        cases[f"mutant-{i:02d}"] = (nb, {"cells": {mutant.test_cell: 0.0}})
+    # The catalogue of honest mistakes is graded, lab by lab, in tests/test_grading.py.
     folder = root / "submissions"
     folder.mkdir()
     for name, (content, _) in cases.items():

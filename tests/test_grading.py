@@ -1,5 +1,7 @@
-"""Grading through nbgrader itself: the solution scores full marks, the released lab scores 0
-on every graded test, and each mutant in the catalogue loses the points of its exercise."""
+"""Grading every lab's catalogue: through rlcourse-grade (the trusted path, in its sandbox)
+the solution scores full marks, the released lab 0 on every graded test, and each mutant
+loses the points of its exercise with a message that names it; through `nbgrader autograde`
+itself the solution scores full marks and the released lab 0."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from tests.conftest import (
     LABS,
     REPO,
     cell_source,
+    exercise_cells,
     lab_path,
     load_notebook,
     mutants_of,
@@ -50,23 +53,21 @@ def mutant_notebook(lab: str, *mutants) -> dict:
 def mutant_rounds(lab: str) -> list[list[int]]:
     """Which mutants share a graded notebook: ``[[index, ...], ...]``.
 
-    A lab whose catalogue declares ``DEPENDS`` (graded cell -> the answer cells its checks
-    run) has its mutants packed into as few notebooks as possible, with two rules: no two
-    mutants of one graded cell share a notebook, and no mutant shares one with a mutant of a
-    cell its checks depend on. Each mutant's own cell then loses its points only through its
-    own mistake. Other labs grade one notebook per mutant.
+    Mutants are packed into as few notebooks as possible, with two rules: no two mutants of
+    one graded cell share a notebook, and no mutant shares one with a mutant of a cell that the
+    other's exercise reaches (:func:`tests.conftest.exercise_cells`, read from the notebook,
+    plus any ``DEPENDS`` a catalogue declares: graded cell -> answer cells). Each mutant's own
+    cell then loses its points only through its own mistake.
     """
     import importlib
 
     catalogue = importlib.import_module(f"tests.mutants.{lab.split('_')[0]}")
     mutants = catalogue.MUTANTS
-    depends = getattr(catalogue, "DEPENDS", None)
-    if depends is None:
-        return [[i] for i in range(len(mutants))]
-    own = {}
+    depends = getattr(catalogue, "DEPENDS", {})
+    reach = exercise_cells(lab)
+    needs = {cell: set(reach[cell]) | set(depends.get(cell, ())) for cell in reach}
     for m in mutants:
-        own.setdefault(m.test_cell, set()).add(m.cell)
-    needs = {cell: own[cell] | set(depends.get(cell, ())) for cell in own}
+        needs[m.test_cell].add(m.cell)
     rounds: list[list[int]] = []
     for i, mutant in enumerate(mutants):
         for members in rounds:
@@ -81,44 +82,75 @@ def mutant_rounds(lab: str) -> list[list[int]]:
 
 
 _GRADED: dict[str, dict] = {}
+_NBGRADED: dict[str, dict] = {}
 
 
 # One xdist worker per lab: each lab is graded once, on the worker that runs its tests. The
 # group mark must sit on each test's parameters: pytest-xdist ignores marks on a fixture's
-# params, and then both workers grade every lab.
-PER_LAB = pytest.mark.parametrize(
-    "graded", [pytest.param(lab, marks=pytest.mark.xdist_group(f"nbgrader-{lab}"))
-               for lab in LABS], indirect=True)
+# params, and then both workers grade every lab (shared_once guards against that too).
+def per_lab(fixture: str):
+    return pytest.mark.parametrize(
+        fixture, [pytest.param(lab, marks=pytest.mark.xdist_group(f"grading-{lab}"))
+                  for lab in LABS], indirect=True)
+
+
+def catalogue_submissions(lab: str) -> tuple[dict[str, dict], dict[int, str]]:
+    """The reference, the blank lab and the mutants packed into notebooks (see
+    :func:`mutant_rounds`), with which notebook holds each mutant."""
+    submissions = {"reference": load_notebook(solution_path(lab)),
+                   "blank": load_notebook(lab_path(lab))}
+    mutants = mutants_of(lab)
+    where = {}
+    for k, members in enumerate(mutant_rounds(lab)):
+        submissions[f"mutants-{k:02d}"] = mutant_notebook(lab, *(mutants[i] for i in members))
+        where.update({i: f"mutants-{k:02d}" for i in members})
+    return submissions, where
 
 
 @pytest.fixture
 def graded(request, tmp_path_factory):
-    """A copy of the course, with one lab's submissions graded by `nbgrader autograde`.
-
-    Graded once per lab and reused by every test of that lab.
-    """
+    """One lab's catalogue graded by rlcourse-grade, in its sandbox: the reference, the blank
+    lab and every mutant. Graded once per lab and reused by every test of that lab."""
     lab = request.param
     if lab not in _GRADED:
-        data = shared_once(tmp_path_factory, f"nbgrader-{lab}", lambda root: grade_lab(lab, root))
-        data["root"] = Path(data["root"])
+        data = shared_once(tmp_path_factory, f"grade-{lab}", lambda root: grade_lab(lab, root))
         data["where"] = {int(i): name for i, name in data["where"].items()}
-        data["scores"] = {student: {cell: tuple(v) for cell, v in cells.items()}
-                          for student, cells in data["scores"].items()}
         _GRADED[lab] = data
     return _GRADED[lab]
 
 
 def grade_lab(lab: str, root) -> dict:
+    from rlcourse.grading.cli import grade_batch
+
+    submissions, where = catalogue_submissions(lab)
+    folder = root / "submissions"
+    folder.mkdir()
+    for student, nb in submissions.items():
+        (folder / f"{student}.ipynb").write_text(json.dumps(nb, indent=1))
+    results = grade_batch(lab, folder, root / "out", workers=2, log=lambda line: None)
+    tests = {r["student"]: {t["grade_id"]: t for t in r["tests"]} for r in results}
+    return {"lab": lab, "root": str(root), "tests": tests, "where": where,
+            "rounds": mutant_rounds(lab), "errors": {r["student"]: r["error"] for r in results}}
+
+
+@pytest.fixture
+def nbgraded(request, tmp_path_factory):
+    """The reference and the blank lab of one lab graded by `nbgrader autograde` itself."""
+    lab = request.param
+    if lab not in _NBGRADED:
+        data = shared_once(tmp_path_factory, f"nbgrader-{lab}", lambda root: nbgrade_lab(lab, root))
+        data["root"] = Path(data["root"])
+        data["scores"] = {student: {cell: tuple(v) for cell, v in cells.items()}
+                          for student, cells in data["scores"].items()}
+        _NBGRADED[lab] = data
+    return _NBGRADED[lab]
+
+
+def nbgrade_lab(lab: str, root) -> dict:
     LAB = lab  # noqa: N806
     shutil.copytree(REPO / "solutions", root / "solutions")
     submissions = {"reference": load_notebook(solution_path(LAB)),
                    "blank": load_notebook(lab_path(LAB))}
-    mutants = mutants_of(lab)
-    rounds = mutant_rounds(lab)
-    where = {}
-    for k, members in enumerate(rounds):
-        submissions[f"mutants-{k:02d}"] = mutant_notebook(lab, *(mutants[i] for i in members))
-        where.update({i: f"mutants-{k:02d}" for i in members})
     for student, nb in submissions.items():
         folder = root / "submitted" / student / LAB
         folder.mkdir(parents=True)
@@ -138,71 +170,100 @@ def grade_lab(lab: str, root) -> dict:
         for student in submissions:
             notebook = gradebook.find_submission_notebook(LAB, LAB, student)
             scores[student] = {g.name: (g.score, g.max_score) for g in notebook.grades}
-    return {"lab": lab, "root": str(root), "scores": scores, "where": where, "rounds": rounds}
+    return {"lab": lab, "root": str(root), "scores": scores}
 
 
-@PER_LAB
+@per_lab("graded")
 def test_the_solution_scores_full_marks(graded):
-    scores = graded["scores"]["reference"]
-    assert scores, "no graded cells"
-    for cell, (score, max_score) in scores.items():
-        assert score == max_score > 0, f"{cell}: {score}/{max_score}"
-    assert sum(s for s, _ in scores.values()) == total_points(graded["lab"])
+    tests = graded["tests"]["reference"]
+    assert tests, f"no graded cells: {graded['errors']['reference']}"
+    for cell, t in tests.items():
+        assert t["points"] == t["max_points"] > 0, f"{cell}: {t['messages']}"
+    assert sum(t["points"] for t in tests.values()) == total_points(graded["lab"])
 
 
-@PER_LAB
+@per_lab("graded")
 def test_the_released_lab_fails_every_graded_test(graded):
-    for cell, (score, max_score) in graded["scores"]["blank"].items():
-        assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
+    for cell, t in graded["tests"]["blank"].items():
+        assert t["points"] == 0 and t["max_points"] > 0, f"{cell}: {t['messages']}"
+        assert any("Replace `raise NotImplementedError()`" in m for m in t["messages"]), \
+            t["messages"]
 
 
-@PER_LAB
-def test_each_mutant_loses_the_points_of_its_exercise(graded):
-    lost = []
+@per_lab("graded")
+def test_each_mutant_loses_the_points_of_its_exercise_and_is_told_why(graded):
+    wrong = []
     for index, mutant in enumerate(mutants_of(graded["lab"])):
-        scores = graded["scores"][graded["where"][index]]
-        score, max_score = scores[mutant.test_cell]
-        if not score == 0 < max_score:
-            lost.append(f"{mutant.name}: {mutant.test_cell} scored {score}/{max_score}")
-    assert not lost, lost
+        student = graded["where"][index]
+        t = graded["tests"][student].get(mutant.test_cell)
+        if t is None:
+            wrong.append(f"{mutant.name}: {student} has no {mutant.test_cell}: "
+                         f"{graded['errors'][student]}")
+            continue
+        if not t["points"] == 0 < t["max_points"]:
+            wrong.append(f"{mutant.name}: {mutant.test_cell} scored {t['points']}")
+        failed = [m for m in t["messages"] if m.startswith("\u2718")]
+        # A mistake only the hidden checks catch is shown as "hidden checks failed".
+        if not any(mutant.message in m for m in failed) and \
+                not all(m.endswith("hidden checks failed") for m in failed):
+            wrong.append(f"{mutant.name}: no message names it: {failed}")
+    assert not wrong, wrong
     assert len(mutants_of(graded["lab"])) >= 3
 
 
 def test_mutants_that_share_a_notebook_never_touch_each_others_exercise():
-    import importlib
-
     for lab in LABS:
         mutants = mutants_of(lab)
         rounds = mutant_rounds(lab)
+        reach = exercise_cells(lab)
         assert sorted(i for members in rounds for i in members) == list(range(len(mutants)))
-        depends = getattr(importlib.import_module(f"tests.mutants.{lab.split('_')[0]}"),
-                          "DEPENDS", {})
         for members in rounds:
             cells = [mutants[i].test_cell for i in members]
             assert len(set(cells)) == len(cells), (lab, cells)
             for i in members:
                 for j in members:
                     if i != j:
-                        assert mutants[j].cell not in depends.get(mutants[i].test_cell, ()), \
+                        assert mutants[j].cell not in reach[mutants[i].test_cell], \
                             (lab, mutants[i].name, mutants[j].name)
 
 
-@PER_LAB
-def test_the_export_csv_holds_every_student(graded):
+def test_what_an_exercise_reaches_is_read_from_the_notebook():
+    # Lab 03's VPG loop calls the student's batch collection, GAE (which calls the TD
+    # residuals) and the loss; lab 05's policy iteration reaches the relations through the
+    # backups and the evaluation.
+    assert {"collect_batch", "gae", "td_residuals", "pg_loss", "vpg"} <= \
+        exercise_cells("lab03_policy_gradients")["check_vpg"]
+    assert {"relations", "backups", "evaluation", "policy_iteration"} <= \
+        exercise_cells("lab05_bellman")["check_policy_iteration"]
+    assert exercise_cells("lab06_sampled_backups")["check_exploration"] == {"exploration"}
+
+
+@per_lab("nbgraded")
+def test_nbgrader_autograde_gives_the_solution_full_marks_and_the_lab_zero(nbgraded):
+    scores = nbgraded["scores"]
+    for cell, (score, max_score) in scores["reference"].items():
+        assert score == max_score > 0, f"{cell}: {score}/{max_score}"
+    assert sum(s for s, _ in scores["reference"].values()) == total_points(nbgraded["lab"])
+    for cell, (score, max_score) in scores["blank"].items():
+        assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
+
+
+@per_lab("nbgraded")
+def test_the_export_csv_holds_every_student(nbgraded):
     import csv
 
-    with open(graded["root"] / "grades.csv") as f:
+    with open(nbgraded["root"] / "grades.csv") as f:
         rows = {row["student_id"]: row for row in csv.DictReader(f)}
-    full = total_points(graded["lab"])
+    full = total_points(nbgraded["lab"])
     assert float(rows["reference"]["score"]) == float(rows["reference"]["max_score"]) == full
     assert float(rows["blank"]["score"]) == 0
-    assert len(rows) == 2 + len(graded["rounds"])
+    assert set(rows) == {"reference", "blank"}
 
 
-@PER_LAB
-def test_autograded_notebooks_keep_the_nbgrader_metadata(graded):
-    lab = graded["lab"]
-    path = graded["root"] / "autograded" / "reference" / lab / f"{lab}.ipynb"
+@per_lab("nbgraded")
+def test_autograded_notebooks_keep_the_nbgrader_metadata(nbgraded):
+    lab = nbgraded["lab"]
+    path = nbgraded["root"] / "autograded" / "reference" / lab / f"{lab}.ipynb"
     cells = [c for c in load_notebook(path)["cells"] if "nbgrader" in c["metadata"]]
     graded_ids = {c["metadata"]["nbgrader"]["grade_id"] for c in cells
                   if c["metadata"]["nbgrader"].get("grade")}
