@@ -22,8 +22,17 @@ import sys
 import tempfile
 from pathlib import Path
 
-from tests.conftest import BIN, LABS, REPO, cell_source, lab_path, load_notebook, mutants_of, \
-    mutate, solution_path
+from tests.conftest import (
+    BIN,
+    LABS,
+    REPO,
+    cell_source,
+    lab_path,
+    load_notebook,
+    mutants_of,
+    mutate,
+    solution_path,
+)
 
 
 def catalogue_notebooks(lab: str) -> dict[str, dict]:

@@ -14,7 +14,7 @@ import torch
 
 from rlcourse.bridge import BridgeError, LoopbackBridge, StudentError, decode, encode
 from rlcourse.checks import run_check
-from rlcourse.grading.engine import _nbgrader, _source, grade_notebook, parse_checks
+from rlcourse.grading.engine import _nbgrader, _source, parse_checks
 from tests.conftest import LABS, load_notebook, solution_path
 
 

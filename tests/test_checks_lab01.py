@@ -11,7 +11,6 @@ from tests.conftest import mutant_namespace
 from tests.mutants.lab01 import MUTANTS
 
 
-
 def test_check_prints_a_tick_on_success(capsys):
     assert check("lab01.categorical", reference.Categorical) is None
     assert capsys.readouterr().out.startswith("\u2714 lab01.categorical: ")

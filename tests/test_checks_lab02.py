@@ -12,7 +12,6 @@ from rlcourse.checks import run_check
 from rlcourse.checks.lab02 import Cosine, Linear, Quadratic, RewardTable, Step, tail_probability
 
 
-
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():
     def sf_gradient_gaussian(f, mean, log_std, n_samples, rng):
         raise NotImplementedError()

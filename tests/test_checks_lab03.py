@@ -19,7 +19,6 @@ from rlcourse.mdp import (
 from rlcourse.reference import lab03_policy_gradients as reference
 
 
-
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():
     def gae(rewards, values, next_values, terminated, truncated, gamma, lam):
         raise NotImplementedError()

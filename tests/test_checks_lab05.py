@@ -12,7 +12,6 @@ from rlcourse.mdp import TabularMDP
 from rlcourse.reference import lab05_bellman as reference
 
 
-
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():
     def value_iteration(mdp, tol=1e-10, max_iterations=10_000):
         raise NotImplementedError()

@@ -7,19 +7,10 @@ import numpy as np
 import pytest
 
 from rlcourse.checks import run_check
-from rlcourse.checks.lab06 import (
-    Rule,
-    make_env,
-    parse_log,
-    policy_value,
-    replay,
-    value_iteration,
-)
-from rlcourse.mdp import TabularMDP
-from rlcourse.probes import RecordEvents
+from rlcourse.checks.lab06 import Rule, parse_log, replay
+from rlcourse.mdp import TabularMDP, evaluate_policy, optimal_q
+from rlcourse.probes import RecordEvents, make_env
 from rlcourse.reference import lab06_sampled_backups as reference
-
-
 
 # --- the oracles the checks lean on -------------------------------------------------------------
 
@@ -31,17 +22,17 @@ def test_value_iteration_on_a_two_state_chain_matches_the_closed_form():
     R = np.zeros((2, 2, 2))
     R[0, 0, 0] = 1.0
     mdp = TabularMDP(P, R, 0.9, np.array([False, True]))
-    q = value_iteration(mdp)
+    q = optimal_q(mdp)
     np.testing.assert_allclose(q[0], [1 / (1 - 0.9), 0.0], atol=1e-9)
-    np.testing.assert_allclose(policy_value(mdp, np.array([0, 0])), [10.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(evaluate_policy(mdp, np.array([0, 0]))[0], [10.0, 0.0], atol=1e-9)
 
 
 def test_greedy_policy_of_q_star_is_optimal_on_frozen_lake():
     env = make_env("FrozenLake-v1")
     mdp = TabularMDP.from_gym(env, gamma=0.95)
     env.close()
-    q = value_iteration(mdp)
-    v = policy_value(mdp, q.argmax(axis=1))
+    q = optimal_q(mdp)
+    v, _ = evaluate_policy(mdp, q.argmax(axis=1))
     np.testing.assert_allclose(v, q.max(axis=1), atol=1e-9)
 
 

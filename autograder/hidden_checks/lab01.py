@@ -18,16 +18,16 @@ from rlcourse.checks.lab01 import (
     ConstantPolicy,
     LinearFeedbackPolicy,
     TablePolicy,
-    _as_pair,
-    _compare,
-    _result_fields,
-    _tensor,
+    cem_fields,
     check_gradient,
+    compare_tensors,
+    estimate_pair,
     exact_finite_horizon_return,
     make_env,
     run_cem_on_quadratic,
     run_rollout,
 )
+from rlcourse.checks.toolkit import as_tensor
 
 
 @register("lab01.rollout", hidden=True)
@@ -71,7 +71,7 @@ def hidden_estimate_return(estimate_return, *, seed: int = 0) -> int:
     env = make_env("FrozenLake-v1", is_slippery=False)
     describe = f"estimate_return(FrozenLake-v1 is_slippery=False, path_policy, 10, 100, seed={s})"
     try:
-        mean, stderr = _as_pair(call(estimate_return, env, TablePolicy(path), 10, 100, s,
+        mean, stderr = estimate_pair(call(estimate_return, env, TablePolicy(path), 10, 100, s,
                                      describe=describe), describe)
     finally:
         env.close()
@@ -90,7 +90,7 @@ def hidden_estimate_return(estimate_return, *, seed: int = 0) -> int:
     describe = (f"estimate_return(FrozenLake-v1, table_policy, n_episodes={n_episodes}, "
                 f"max_steps={horizon}, seed={s})")
     try:
-        mean, stderr = _as_pair(call(estimate_return, env, TablePolicy(table),
+        mean, stderr = estimate_pair(call(estimate_return, env, TablePolicy(table),
                                      n_episodes, horizon, s, describe=describe), describe)
     finally:
         env.close()
@@ -112,10 +112,10 @@ def hidden_categorical(Categorical, *, seed: int = 0) -> int:
     reference = torch.distributions.Categorical(logits=logits)
     dist = call(Categorical, logits, describe="Categorical(float32 logits of shape (2, 3, 4, 5))")
     describe = "Categorical(float32 logits (2, 3, 4, 5)).log_prob(actions)"
-    got = _tensor(call(dist.log_prob, actions, describe=describe), describe, (2, 3, 4))
-    _compare(got, reference.log_prob(actions), describe, "", atol=1e-5)
+    got = as_tensor(call(dist.log_prob, actions, describe=describe), describe, (2, 3, 4))
+    compare_tensors(got, reference.log_prob(actions), describe, "", atol=1e-5)
     describe = "Categorical(float32 logits (2, 3, 4, 5)).sample(generator)"
-    draws = _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
+    draws = as_tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
                          describe=describe), describe, (2, 3, 4))
     if draws.min() < 0 or draws.max() > 4:
         fail(f"{describe} drew actions outside 0..4")
@@ -124,8 +124,8 @@ def hidden_categorical(Categorical, *, seed: int = 0) -> int:
     logits = torch.tensor([[0.0, 60.0, 0.0]], dtype=torch.float64)
     dist = call(Categorical, logits, describe="Categorical(logits [[0, 60, 0]])")
     describe = "Categorical(logits [[0, 60, 0]]).entropy()"
-    entropy = _tensor(call(dist.entropy, describe=describe), describe, (1,))
-    _compare(entropy, torch.distributions.Categorical(logits=logits).entropy(), describe, "")
+    entropy = as_tensor(call(dist.entropy, describe=describe), describe, (1,))
+    compare_tensors(entropy, torch.distributions.Categorical(logits=logits).entropy(), describe, "")
 
     logits = torch.randn(7, generator=gen, dtype=torch.float64)
     check_gradient(Categorical, [logits], ["logits"], torch.tensor(3),
@@ -145,13 +145,13 @@ def hidden_diag_gaussian(DiagGaussian, *, seed: int = 0) -> int:
     label = "DiagGaussian(float32 mean (2, 3, 4), log_std (2, 3, 4))"
     dist = call(DiagGaussian, mean, log_std, describe=label)
     describe = f"{label}.log_prob(actions)"
-    _compare(_tensor(call(dist.log_prob, actions, describe=describe), describe, (2, 3)),
+    compare_tensors(as_tensor(call(dist.log_prob, actions, describe=describe), describe, (2, 3)),
              reference.log_prob(actions), describe, "", atol=1e-4)
     describe = f"{label}.entropy()"
-    _compare(_tensor(call(dist.entropy, describe=describe), describe, (2, 3)),
+    compare_tensors(as_tensor(call(dist.entropy, describe=describe), describe, (2, 3)),
              reference.entropy(), describe, "", atol=1e-5)
     describe = f"{label}.sample(generator)"
-    _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed), describe=describe),
+    as_tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed), describe=describe),
             describe, (2, 3, 4))
 
     mean = torch.randn(3, generator=gen, dtype=torch.float64)
@@ -175,7 +175,7 @@ def hidden_cem(cross_entropy_method, *, seed: int = 0) -> int:
         result = call(cross_entropy_method, objective, 5, n_iterations=15, population=60,
                       elite_frac=0.25, init_std=0.5, extra_std=0.1, seed=seed + 1000,
                       describe=describe)
-        mean, _, _ = _result_fields(result, describe, 5)
+        mean, _, _ = cem_fields(result, describe, 5)
         returns = [objective.episode(mean, 20_000_033 + 31 * seed + k) for k in range(10)]
     finally:
         objective.close()

@@ -267,16 +267,30 @@ def _transient_system(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.n
     return system, live
 
 
-def policy_values(mdp: TabularMDP, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ``V^pi`` and ``Q^pi`` of the softmax policy, by a linear solve.
+def evaluate_policy(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``V^pi`` and ``Q^pi`` of a policy table, by a linear solve.
 
     ``V = r_pi + gamma P_pi V`` on non-terminal states, ``V = 0`` on terminal ones, and
     ``Q[s, a] = r[s, a] + gamma sum_s' P[s, a, s'] V[s']`` (lecture 05's Bellman equation).
 
+    Args:
+        mdp: the MDP.
+        pi: ``(n_states, n_actions)`` action probabilities per state, or ``(n_states,)`` the
+            action of a deterministic policy.
+
     Returns:
         ``(v, q)``: ``(n_states,)`` and ``(n_states, n_actions)``.
+
+    Raises:
+        ValueError: where the values are infinite (with ``gamma = 1``, a policy under which
+            some episodes never end).
     """
-    pi = softmax_policy(_check_logits(mdp, logits))
+    pi = np.asarray(pi)
+    if pi.shape == (mdp.n_states,) and np.issubdtype(pi.dtype, np.integer):
+        pi = np.eye(mdp.n_actions)[pi]
+    if pi.shape != (mdp.n_states, mdp.n_actions):
+        raise ValueError(f"pi should have shape ({mdp.n_states}, {mdp.n_actions}) (action "
+                         f"probabilities) or ({mdp.n_states},) (actions), got {pi.shape}")
     system, live = _transient_system(mdp, pi)
     r_pi = (pi * mdp.expected_reward()).sum(axis=1)
     v = np.zeros(mdp.n_states)
@@ -284,6 +298,29 @@ def policy_values(mdp: TabularMDP, logits: np.ndarray) -> tuple[np.ndarray, np.n
     q = mdp.expected_reward() + mdp.gamma * mdp.P @ v
     q[mdp.terminal] = 0.0
     return v, q
+
+
+def optimal_q(mdp: TabularMDP, tol: float = 1e-12, max_iterations: int = 100_000) -> np.ndarray:
+    """``Q*`` ``(n_states, n_actions)``: value iteration ``Q <- r + gamma P max Q`` from 0,
+    until no entry moves by ``tol``. Lab 05 builds it; checks and lectures use this one."""
+    reward = mdp.expected_reward()
+    q = np.zeros((mdp.n_states, mdp.n_actions))
+    for _ in range(max_iterations):
+        q_next = reward + mdp.gamma * mdp.P @ q.max(axis=1)
+        if np.max(np.abs(q_next - q)) < tol:
+            return q_next
+        q = q_next
+    return q
+
+
+def policy_values(mdp: TabularMDP, logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ``V^pi`` and ``Q^pi`` of the softmax policy ``softmax(logits)``
+    (:func:`evaluate_policy`).
+
+    Returns:
+        ``(v, q)``: ``(n_states,)`` and ``(n_states, n_actions)``.
+    """
+    return evaluate_policy(mdp, softmax_policy(_check_logits(mdp, logits)))
 
 
 def state_visitation(mdp: TabularMDP, logits: np.ndarray) -> np.ndarray:

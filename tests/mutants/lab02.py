@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from tests.mutants import Mutant
 
-
 MUTANTS = [
     # (a) scores
     Mutant(

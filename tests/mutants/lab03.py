@@ -10,7 +10,6 @@ from __future__ import annotations
 
 from tests.mutants import Mutant
 
-
 MUTANTS = [
     # (a) the score of a trajectory, and REINFORCE
     Mutant("repeated states overwrite instead of adding (fancy-index +=)", "trajectory_score",

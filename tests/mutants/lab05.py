@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from tests.mutants import Mutant
 
-
 GAUSS_SEIDEL_EVALUATION = """for s in range(mdp.n_states):
             q[s] = backup_pi(mdp, q, pi)[s]  # in place: later states see the new rows"""
 

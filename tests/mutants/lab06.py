@@ -12,7 +12,6 @@ from __future__ import annotations
 
 from tests.mutants import Mutant
 
-
 MUTANTS = [
     # (a) exploration
     Mutant(

@@ -15,6 +15,13 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks.toolkit import (
+    Z_TOL,
+    as_tensor,
+    finite_differences,
+    first_mismatch,
+    frequencies_match,
+)
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     BALANCE_WEIGHTS,
     FROZEN_LAKE_POLICY,
@@ -278,7 +285,7 @@ def exact_finite_horizon_return(env_id: str, policy_table: np.ndarray, horizon: 
     return float(mdp.initial @ value)
 
 
-def _as_pair(result, describe: str) -> tuple[float, float]:
+def estimate_pair(result, describe: str) -> tuple[float, float]:
     try:
         mean, stderr = result
         return float(mean), float(stderr)
@@ -297,7 +304,7 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
     env = _seed_recording_env("CartPole-v1")
     describe = f"estimate_return(CartPole-v1, balancing_policy, n_episodes=5, max_steps=50, seed={s})"
     try:
-        mean, stderr = _as_pair(
+        mean, stderr = estimate_pair(
             call(estimate_return, env, balancing_policy, 5, 50, s, describe=describe), describe
         )
     finally:
@@ -328,7 +335,7 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
     describe = (f"estimate_return(FrozenLake-v1, table_policy, n_episodes={n_episodes}, "
                 f"max_steps={horizon}, seed={s})")
     try:
-        mean, stderr = _as_pair(
+        mean, stderr = estimate_pair(
             call(estimate_return, env, frozen_lake_policy, n_episodes, horizon, s,
                  describe=describe),
             describe,
@@ -358,25 +365,11 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-def _first_mismatch(got, expected, atol=1e-6, rtol=1e-6) -> str:
-    got = np.asarray(got, dtype=np.float64)
-    expected = np.asarray(expected, dtype=np.float64)
-    bad = ~np.isclose(got, expected, atol=atol, rtol=rtol)
-    index = tuple(int(i) for i in np.argwhere(bad)[0])
-    return f"at index {index}: got {got[index]:.6g}, expected {expected[index]:.6g}"
 
 
-def _tensor(value, describe: str, shape: tuple[int, ...]):
-    import torch
-
-    if not isinstance(value, torch.Tensor):
-        fail(f"{describe} should return a torch.Tensor, got {type(value).__name__}")
-    if tuple(value.shape) != shape:
-        fail(f"{describe} should have shape {shape}, got {tuple(value.shape)}")
-    return value
 
 
-def _compare(got, expected, describe: str, formula: str, atol: float = 1e-6) -> None:
+def compare_tensors(got, expected, describe: str, formula: str, atol: float = 1e-6) -> None:
     import torch
 
     if not torch.isfinite(got).all():
@@ -385,23 +378,10 @@ def _compare(got, expected, describe: str, formula: str, atol: float = 1e-6) -> 
             f"compute it in log space without exponentiating large numbers. {formula}"
         )
     if not torch.allclose(got.double(), expected.double(), atol=atol, rtol=1e-6):
-        fail(f"{describe} is wrong {_first_mismatch(got.detach(), expected.detach(), atol)}. "
+        fail(f"{describe} is wrong {first_mismatch(got.detach(), expected.detach(), atol)}. "
              f"{formula}")
 
 
-def finite_difference_gradient(fn: Callable, x, eps: float = 1e-6):
-    """Central differences of a scalar function of a float64 tensor."""
-    import torch
-
-    grad = torch.zeros_like(x)
-    flat = x.detach().clone().reshape(-1)
-    for i in range(flat.numel()):
-        plus, minus = flat.clone(), flat.clone()
-        plus[i] += eps
-        minus[i] -= eps
-        grad.reshape(-1)[i] = (float(fn(plus.reshape(x.shape))) -
-                               float(fn(minus.reshape(x.shape)))) / (2 * eps)
-    return grad
 
 
 def check_gradient(make_dist: Callable, params: list, names: list[str], actions,
@@ -425,23 +405,19 @@ def check_gradient(make_dist: Callable, params: list, names: list[str], actions,
             dist = call(make_dist, *args, describe=describe)
             return call(dist.log_prob, actions, describe=f"{describe}.log_prob(actions)").sum()
 
-        numeric = finite_difference_gradient(total, param.detach())
+        numeric = finite_differences(total, param.detach())
         if not torch.allclose(grad.double(), numeric.double(), atol=1e-5, rtol=1e-4):
             fail(
                 f"{describe}: the gradient of log_prob with respect to {name} does not match "
-                f"finite differences {_first_mismatch(grad, numeric, 1e-5, 1e-4)}"
+                f"finite differences {first_mismatch(grad, numeric, 1e-5, 1e-4)}"
             )
 
 
-def _frequencies_match(samples, probs, describe: str) -> None:
-    """Each action's frequency within 5 standard errors of its probability."""
-    counts = np.bincount(np.asarray(samples).reshape(-1), minlength=probs.shape[-1])
-    n = counts.sum()
-    freq = counts / n
-    se = np.sqrt(probs * (1 - probs) / n) + 1e-12
-    z = np.abs(freq - probs) / se
-    if (z > 5).any():
-        a = int(np.argmax(z))
+def frequencies_match_softmax(samples, probs, describe: str) -> None:
+    """Each action's frequency within :data:`Z_TOL` standard errors of its probability."""
+    ok, a, freq = frequencies_match(samples, probs)
+    if not ok:
+        n = np.asarray(samples).size
         greedy = " Taking the argmax is greedy, not a sample." if freq.max() == 1.0 else ""
         fail(
             f"{describe} should draw each action with probability softmax(logits); action {a} "
@@ -463,11 +439,11 @@ def check_categorical(Categorical: Callable, *, seed: int = 0) -> int:
         reference = torch.distributions.Categorical(logits=logits)
         dist = call(Categorical, logits, describe=f"Categorical(logits of shape {shape})")
         describe = f"Categorical(logits of shape {shape}).log_prob(actions)"
-        got = _tensor(call(dist.log_prob, actions, describe=describe), describe, shape[:-1])
-        _compare(got, reference.log_prob(actions), describe, formula)
+        got = as_tensor(call(dist.log_prob, actions, describe=describe), describe, shape[:-1])
+        compare_tensors(got, reference.log_prob(actions), describe, formula)
         describe = f"Categorical(logits of shape {shape}).entropy()"
-        got = _tensor(call(dist.entropy, describe=describe), describe, shape[:-1])
-        _compare(got, reference.entropy(), describe, "H = -sum_a pi(a) log pi(a).")
+        got = as_tensor(call(dist.entropy, describe=describe), describe, shape[:-1])
+        compare_tensors(got, reference.entropy(), describe, "H = -sum_a pi(a) log pi(a).")
         n += 2
 
     # Large logits: exp(1000) overflows, log-sum-exp does not.
@@ -476,12 +452,12 @@ def check_categorical(Categorical: Callable, *, seed: int = 0) -> int:
     reference = torch.distributions.Categorical(logits=logits)
     dist = call(Categorical, logits, describe="Categorical(logits of size 1000)")
     describe = "Categorical(logits of size 1000).log_prob(actions)"
-    got = _tensor(call(dist.log_prob, actions, describe=describe), describe, (2,))
-    _compare(got, reference.log_prob(actions), describe,
+    got = as_tensor(call(dist.log_prob, actions, describe=describe), describe, (2,))
+    compare_tensors(got, reference.log_prob(actions), describe,
              "Subtract the max before exponentiating: " + formula)
     describe = "Categorical(logits of size 1000).entropy()"
-    got = _tensor(call(dist.entropy, describe=describe), describe, (2,))
-    _compare(got, reference.entropy(), describe, "Compute pi(a) log pi(a) from log-probabilities.")
+    got = as_tensor(call(dist.entropy, describe=describe), describe, (2,))
+    compare_tensors(got, reference.entropy(), describe, "Compute pi(a) log pi(a) from log-probabilities.")
     n += 2
 
     # Sampling: shape, dtype, reproducibility and frequencies.
@@ -489,7 +465,7 @@ def check_categorical(Categorical: Callable, *, seed: int = 0) -> int:
     logits = torch.log(torch.tensor(probs)).expand(20000, 4)
     dist = call(Categorical, logits, describe="Categorical(logits of shape (20000, 4))")
     describe = "Categorical(logits of shape (20000, 4)).sample(generator)"
-    draws = _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
+    draws = as_tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
                          describe=describe), describe, (20000,))
     if draws.dtype != torch.int64:
         fail(f"{describe} should return int64 action indices, got {draws.dtype}")
@@ -497,7 +473,7 @@ def check_categorical(Categorical: Callable, *, seed: int = 0) -> int:
     if not torch.equal(draws, again):
         fail(f"{describe} gave different samples for the same generator seed; draw all randomness "
              "from the generator you are given")
-    _frequencies_match(draws.numpy(), probs, describe)
+    frequencies_match_softmax(draws.numpy(), probs, describe)
     n += 3
 
     logits = torch.randn(3, 5, generator=gen, dtype=torch.float64)
@@ -526,11 +502,11 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
         label = f"DiagGaussian(mean of shape {(*batch, dim)}, log_std of shape {std_shape})"
         dist = call(DiagGaussian, mean, log_std, describe=label)
         describe = f"{label}.log_prob(actions)"
-        got = _tensor(call(dist.log_prob, actions, describe=describe), describe, batch)
-        _compare(got, reference.log_prob(actions), describe, formula)
+        got = as_tensor(call(dist.log_prob, actions, describe=describe), describe, batch)
+        compare_tensors(got, reference.log_prob(actions), describe, formula)
         describe = f"{label}.entropy()"
-        got = _tensor(call(dist.entropy, describe=describe), describe, batch)
-        _compare(got, reference.entropy(), describe,
+        got = as_tensor(call(dist.entropy, describe=describe), describe, batch)
+        compare_tensors(got, reference.entropy(), describe,
                  "H = sum_i [ log sigma_i + log(2 pi e) / 2 ].")
         n += 2
 
@@ -540,7 +516,7 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
     batch_mean = mean.expand(20000, 3)
     dist = call(DiagGaussian, batch_mean, log_std, describe="DiagGaussian(mean (20000, 3), log_std (3,))")
     describe = "DiagGaussian(mean (20000, 3), log_std (3,)).sample(generator)"
-    draws = _tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
+    draws = as_tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
                          describe=describe), describe, (20000, 3))
     again = call(dist.sample, generator=torch.Generator().manual_seed(seed), describe=describe)
     if not torch.equal(draws, again):
@@ -548,11 +524,11 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
              "from the generator you are given")
     std = log_std.exp()
     se_mean = std / math.sqrt(20000)
-    if ((draws.mean(0) - mean).abs() > 5 * se_mean).any():
+    if ((draws.mean(0) - mean).abs() > Z_TOL * se_mean).any():
         fail(f"{describe}: the sample mean is {draws.mean(0).numpy().round(3)}, expected "
              f"{mean.numpy()} (within 5 standard errors); samples are mean + std * noise")
     se_std = std / math.sqrt(2 * 20000)
-    if ((draws.std(0) - std).abs() > 5 * se_std).any():
+    if ((draws.std(0) - std).abs() > Z_TOL * se_std).any():
         fail(f"{describe}: the sample std is {draws.std(0).numpy().round(3)}, expected "
              f"{std.numpy()} = exp(log_std) (within 5 standard errors)")
     n += 3
@@ -570,7 +546,7 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-def _result_fields(result, describe: str, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
+def cem_fields(result, describe: str, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
     for attr in ("mean", "std", "history"):
         if not hasattr(result, attr):
             fail(f"{describe} should return a CEMResult(mean=..., std=..., history=...), got "
@@ -595,7 +571,7 @@ def run_cem_on_quadratic(cem: Callable, center: np.ndarray, seed: int, n_iterati
     result = call(cem, objective, dim, n_iterations=n_iterations, population=population,
                   elite_frac=elite_frac, init_std=init_std, extra_std=0.0, seed=seed,
                   describe=describe)
-    mean, std, history = _result_fields(result, describe, dim)
+    mean, std, history = cem_fields(result, describe, dim)
     if objective.calls != n_iterations * population:
         fail(f"{describe} called the objective {objective.calls} times; it should evaluate each "
              f"of the {population} samples once per iteration ({n_iterations * population} calls)")
@@ -644,7 +620,7 @@ def check_cem(cross_entropy_method: Callable, *, seed: int = 0) -> int:
         result = call(cross_entropy_method, CountingQuadratic(np.ones(2)), 2, n_iterations=3,
                       population=10, elite_frac=0.2, init_std=1.0, extra_std=0.0, seed=s,
                       describe=describe)
-        return _result_fields(result, describe, 2)[0]
+        return cem_fields(result, describe, 2)[0]
 
     if not np.array_equal(short(seed), short(seed)):
         fail("cross_entropy_method gave different results for the same seed; draw every sample "
@@ -661,7 +637,7 @@ def check_cem(cross_entropy_method: Callable, *, seed: int = 0) -> int:
     try:
         result = call(cross_entropy_method, objective, 5, n_iterations=15, population=50,
                       elite_frac=0.2, init_std=1.0, extra_std=0.1, seed=seed, describe=describe)
-        mean, _, _ = _result_fields(result, describe, 5)
+        mean, _, _ = cem_fields(result, describe, 5)
         returns = [objective.episode(mean, 10_000_019 + 97 * seed + k) for k in range(10)]
     finally:
         objective.close()

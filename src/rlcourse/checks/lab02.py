@@ -22,7 +22,17 @@ from collections.abc import Callable
 
 import numpy as np
 
-from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks import call, fail, gradient, register, toolkit
+from rlcourse.checks.toolkit import (  # noqa: F401  (hidden checks import them from here)
+    Z_TOL,
+    check_reproducible,
+    close,
+    diagnose,
+    first_mismatch,
+    is_torch,
+    standard_errors,
+    statistically_close,
+)
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     Cosine,
     GaussianObjective,
@@ -31,13 +41,11 @@ from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's 
     RewardTable,
     Step,
     _as_float_rows,
-    _is_torch,
     _like,
     softmax,
     tail_probability,
 )
 
-Z_TOL = 5.0  # statistical checks: estimates must lie within 5 standard errors
 ORACLE_SAMPLES = 200_000  # samples the checks draw to estimate an estimator's spread
 
 
@@ -47,74 +55,34 @@ ORACLE_SAMPLES = 200_000  # samples the checks draw to estimate an estimator's s
 
 
 # ---------------------------------------------------------------------------------------------
-# Shared helpers: shapes, closeness, diagnosis, statistics
+# Reading answers: the toolkit's, with this lab's advice for values that overflow
 # ---------------------------------------------------------------------------------------------
+
+LOG_SPACE = "work in log space and don't exponentiate large numbers"
 
 
 def as_array(value, describe: str, shape: tuple[int, ...], what: str = "") -> np.ndarray:
-    """A student's array or tensor as a float64 array of ``shape``; fail naming what is off."""
-    label = f"{describe}{' ' + what if what else ''}"
-    if value is None:
-        fail(f"{label} is None; return an array of shape {shape}")
-    if _is_torch(value):
-        value = value.detach().cpu().numpy()
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        fail(f"{label} should be an array of shape {shape}, got {type(value).__name__}")
-    if array.shape != shape:
-        fail(f"{label} should have shape {shape}, got {array.shape}")
-    if not np.isfinite(array).all():
-        fail(f"{label} is not finite ({array[~np.isfinite(array)].flat[0]}); work in log space "
-             "and don't exponentiate large numbers")
-    return array
+    """:func:`rlcourse.checks.toolkit.as_array`, advising log space for non-finite values."""
+    return toolkit.as_array(value, describe, shape, what, finite_hint=LOG_SPACE)
 
 
-def as_pair(value, describe: str, shapes: tuple[tuple[int, ...], tuple[int, ...]],
-            names: tuple[str, str]) -> tuple[np.ndarray, np.ndarray]:
-    """A student's returned pair, each part checked by :func:`as_array`."""
-    if not isinstance(value, (tuple, list)) or len(value) != 2:
-        kind = type(value).__name__
-        extra = f" of shape {tuple(np.shape(value))}" if hasattr(value, "shape") else ""
-        fail(f"{describe} should return a pair ({names[0]}, {names[1]}), got a {kind}{extra}")
-    return (as_array(value[0], describe, shapes[0], f"[0] ({names[0]})"),
-            as_array(value[1], describe, shapes[1], f"[1] ({names[1]})"))
+def as_pair(value, describe: str, shapes, names: tuple[str, str]):
+    """:func:`rlcourse.checks.toolkit.as_pair`, advising log space for non-finite values."""
+    return toolkit.as_pair(value, describe, shapes, names, finite_hint=LOG_SPACE)
 
 
-def close(got: np.ndarray, expected: np.ndarray, atol: float = 1e-8, rtol: float = 1e-6) -> bool:
-    """``np.allclose`` with the checks' default tolerances."""
-    return bool(np.allclose(got, expected, atol=atol, rtol=rtol))
 
 
-def first_mismatch(got, expected, atol: float = 1e-8, rtol: float = 1e-6) -> str:
-    """Where ``got`` first differs from ``expected``, for a message."""
-    got, expected = np.asarray(got, dtype=np.float64), np.asarray(expected, dtype=np.float64)
-    bad = ~np.isclose(got, expected, atol=atol, rtol=rtol)
-    index = tuple(int(i) for i in np.argwhere(bad)[0])
-    return f"at index {index}: got {got[index]:.6g}, expected {expected[index]:.6g}"
 
 
-def diagnose(got: np.ndarray, candidates: list[tuple[np.ndarray, str]], atol: float = 1e-8,
-             rtol: float = 1e-6) -> str | None:
-    """The message of the first known mistake whose answer ``got`` matches, or None."""
-    for answer, message in candidates:
-        if np.shape(answer) == np.shape(got) and close(got, answer, atol, rtol):
-            return message
-    return None
 
 
-def standard_errors(terms: np.ndarray, n: int) -> np.ndarray:
-    """``(m,)`` standard errors of the mean of ``n`` draws of per-sample ``terms (N, m)``."""
-    return terms.std(axis=0) / math.sqrt(n) + 1e-12
 
 
-def statistically_close(got: np.ndarray, expected: np.ndarray, se: np.ndarray) -> bool:
-    """Every component within :data:`Z_TOL` standard errors.
 
-    A floor of ``1e-6 (1 + |expected|)`` leaves room for float32 rounding where an estimator
-    has no spread at all (the pathwise gradient of a linear f).
-    """
-    return bool((np.abs(got - expected) <= Z_TOL * se + 1e-6 * (1 + np.abs(expected))).all())
+
+
+
 
 
 def compare_estimate(got: np.ndarray, exact: np.ndarray, se: np.ndarray, describe: str,
@@ -235,16 +203,6 @@ def check_variance_scaling(run: Callable[[int, int], np.ndarray], describe: str,
              f"factor of 4).{why}")
 
 
-def check_reproducible(run: Callable[[int], np.ndarray], describe: str, seed: int,
-                       generator: str) -> None:
-    """Same generator seed, same estimate; another seed, another estimate."""
-    first, again, other = run(seed), run(seed), run(seed + 1)
-    if not np.array_equal(first, again):
-        fail(f"{describe} gave different estimates for two generators with the same seed; draw "
-             f"every sample from the {generator} you are given")
-    if np.array_equal(first, other):
-        fail(f"{describe} gave the same estimate for seeds {seed} and {seed + 1}; draw every "
-             f"sample from the {generator} you are given, not from a fixed or global one")
 
 
 def random_gaussian(rng: np.random.Generator, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -717,7 +675,7 @@ def run_is_surrogate(is_surrogate: Callable, old_mean: np.ndarray, old_log_std: 
         describe = f"{label} at {where}"
         out = call(is_surrogate, torch.tensor(mean), torch.tensor(log_std), *tensors,
                    describe=describe)
-        if not _is_torch(out):
+        if not is_torch(out):
             fail(f"{describe} returned a {type(out).__name__}; return a 0-d torch tensor so "
                  "that autograd can differentiate it")
         if out.numel() != 1:

@@ -24,8 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.checks import call, fail, gradient, register
-from rlcourse.checks.lab01 import RecordSeeds
-from rlcourse.checks.lab02 import close, diagnose, first_mismatch
+from rlcourse.checks.toolkit import Z_TOL, as_array, close, diagnose, first_mismatch, is_torch
 from rlcourse.mdp import (
     TabularMDP,
     exact_policy_gradient,
@@ -35,31 +34,9 @@ from rlcourse.mdp import (
 )
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     HashPolicy,
+    RecordSeeds,
 )
 from rlcourse.sampling import Batch
-
-Z_TOL = 5.0  # statistical checks: estimates must lie within 5 standard errors
-
-
-def _is_torch(x) -> bool:
-    return type(x).__module__.split(".")[0] == "torch"
-
-
-def _array(value, describe: str, shape: tuple[int, ...]) -> np.ndarray:
-    """The student's answer as a float array of the expected shape, or a failure that says so."""
-    if _is_torch(value):
-        value = value.detach().cpu().numpy()
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        fail(f"{describe} returned a {type(value).__name__}; return a numpy array of shape "
-             f"{shape}")
-    if array.shape != shape:
-        fail(f"{describe} returned shape {array.shape}; expected {shape}")
-    if not np.isfinite(array).all():
-        fail(f"{describe} returned non-finite values at {np.argwhere(~np.isfinite(array))[0]}")
-    return array
-
 
 # ---------------------------------------------------------------------------------------------
 # Batches the checks hand out: hand-made, with every kind of episode boundary
@@ -163,7 +140,7 @@ def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np
     states, actions = np.asarray(states, dtype=np.int64), np.asarray(actions, dtype=np.int64)
     describe = (f"trajectory_score(logits {logits.shape}, states={states.tolist()}, "
                 f"actions={actions.tolist()}) ({what})")
-    got = _array(call(trajectory_score, logits.copy(), states, actions, describe=describe),
+    got = as_array(call(trajectory_score, logits.copy(), states, actions, describe=describe),
                  describe, logits.shape)
     want = fd_trajectory_score(mdp, logits, states, actions, next_states)
     if close(got, want, atol=1e-6, rtol=1e-5):
@@ -219,7 +196,7 @@ def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.n
                     batch: Batch, weights: np.ndarray, what: str) -> np.ndarray:
     describe = (f"tabular_pg_estimate(logits {logits.shape}, batch of {batch.n_episodes} "
                 f"episodes and {len(batch)} steps, weights {what})")
-    got = _array(call(tabular_pg_estimate, logits.copy(), batch, weights.copy(),
+    got = as_array(call(tabular_pg_estimate, logits.copy(), batch, weights.copy(),
                       describe=describe), describe, logits.shape)
     per_episode = per_episode_estimates(logits, batch, weights)
     want = per_episode.mean(axis=0).reshape(logits.shape)
@@ -315,7 +292,7 @@ def run_returns(fn: Callable, name: str, batch: Batch, gamma: float | None, what
 def judge_per_step(fn: Callable, args: tuple, describe: str, batch: Batch, want: np.ndarray,
                    mistakes: list, context: str = "") -> None:
     """Call ``fn(*args)``; fail unless it returns ``want`` ``(T,)``, naming a known mistake."""
-    got = _array(call(fn, *args, describe=describe), describe, (len(batch),))
+    got = as_array(call(fn, *args, describe=describe), describe, (len(batch),))
     if close(got, want):
         return
     hint = diagnose(got, mistakes)
@@ -387,7 +364,7 @@ def check_pg_loss(pg_loss: Callable, *, seed: int = 0) -> int:
         advantages = torch.tensor(rng.normal(size=T))
         describe = f"pg_loss(logp ({T},), advantages ({T},), n_episodes={n_episodes})"
         out = call(pg_loss, logp.clone(), advantages.clone(), n_episodes, describe=describe)
-        if not _is_torch(out):
+        if not is_torch(out):
             fail(f"{describe} returned a {type(out).__name__}; return a 0-d torch tensor, so "
                  "that loss.backward() can reach the policy")
         if out.numel() != 1:
@@ -445,7 +422,7 @@ def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, ext
                  key: np.ndarray, key_name: str) -> np.ndarray:
     shown = "".join(", " + str(e) for e in extra)
     describe = f"{name}(batch of {len(batch)} steps, returns{shown})"
-    got = _array(call(fn, batch, returns.copy(), *extra, describe=describe), describe,
+    got = as_array(call(fn, batch, returns.copy(), *extra, describe=describe), describe,
                  (len(batch),))
     # A baseline may depend on what it is fitted to, never on the action taken at the step.
     for k in np.unique(key):
@@ -482,7 +459,7 @@ def unbiased_with_baseline(fn: Callable, name: str, extra: tuple, seed: int) -> 
     rtg = rtg_definition_fast(batch, 1.0)
     shown = "".join(", " + str(e) for e in extra)
     describe = f"{name}(batch of {n_episodes} tiny-MDP episodes, reward-to-go{shown})"
-    b = _array(call(fn, batch, rtg.copy(), *extra, describe=describe), describe, (len(batch),))
+    b = as_array(call(fn, batch, rtg.copy(), *extra, describe=describe), describe, (len(batch),))
     terms = per_episode_estimates(logits, batch, rtg - b)
     got = terms.mean(axis=0).reshape(logits.shape)
     se = terms.std(axis=0).reshape(logits.shape) / math.sqrt(n_episodes)
@@ -743,7 +720,7 @@ def run_collect_batch(collect_batch: Callable, env_id: str, env_kwargs: dict, po
     fields = {}
     for name in _BATCH_FIELDS:
         value = getattr(batch, name)
-        if _is_torch(value):
+        if is_torch(value):
             value = value.detach().numpy()
         fields[name] = np.asarray(value)
     for name, shape in (("obs", (n_steps, *obs_shape)), ("next_obs", (n_steps, *obs_shape)),

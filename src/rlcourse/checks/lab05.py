@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from rlcourse.checks import CheckFailure, call, fail, register
+from rlcourse.checks.toolkit import as_array
 from rlcourse.mdp import TabularMDP
 
 GREEDY_ATOL = 1e-8  # the default tie tolerance of greedy(q, atol)
@@ -258,24 +259,6 @@ def exact_success(mdp: TabularMDP, actions: np.ndarray, max_steps: int) -> float
 # ---------------------------------------------------------------------------------------------
 
 
-def as_table(value, describe: str, shape: tuple[int, ...],
-             hints: dict[tuple[int, ...], str] | None = None) -> np.ndarray:
-    """The student's result as a finite float array of ``shape``, or a failure that says why."""
-    if value is None:
-        fail(f"{describe} returned None; return the array (did you forget `return`?)")
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        fail(f"{describe} should return a numpy array of shape {shape}, got "
-             f"{type(value).__name__}")
-    if array.shape != tuple(shape):
-        hint = (hints or {}).get(array.shape, "")
-        fail(f"{describe} should have shape {tuple(shape)}, got {array.shape}"
-             + (f": {hint}" if hint else ""))
-    if not np.isfinite(array).all():
-        index = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
-        fail(f"{describe}{list(index)} is {array[index]}; every entry should be finite")
-    return array
 
 
 def _where(index: tuple[int, ...]) -> str:
@@ -361,7 +344,7 @@ def run_q_from_v(q_from_v: Callable, mdp: TabularMDP, v: np.ndarray, name: str =
     """Call ``q_from_v`` and compare with the oracle; return the result."""
     describe = f"q_from_v({label(mdp)}, {name})"
     v_in = np.array(v, dtype=np.float64)
-    got = as_table(call(q_from_v, mdp, v_in, describe=describe), describe,
+    got = as_array(call(q_from_v, mdp, v_in, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(np.asarray(v, dtype=np.float64), v_in, describe, "v")
     expected = oracle_q_from_v(mdp, v) if expected is None else expected
@@ -410,8 +393,8 @@ def run_v_from_q(v_from_q: Callable, q: np.ndarray, pi: np.ndarray, describe: st
     """Call ``v_from_q`` and compare with ``sum_a pi q``."""
     n_states, n_actions = q.shape
     q_in, pi_in = q.copy(), pi.copy()
-    got = as_table(call(v_from_q, q_in, pi_in, describe=describe), describe, (n_states,),
-                   wrong_axis_hint(n_states, n_actions))
+    got = as_array(call(v_from_q, q_in, pi_in, describe=describe), describe, (n_states,),
+                   hints=wrong_axis_hint(n_states, n_actions))
     expect_unchanged(q, q_in, describe, "q")
     expect_unchanged(pi, pi_in, describe, "pi")
     expected = np.einsum("sa,sa->s", pi, q) if expected is None else expected
@@ -458,7 +441,7 @@ def run_advantage(advantage: Callable, q: np.ndarray, pi: np.ndarray, describe: 
                   expected: np.ndarray | None = None) -> np.ndarray:
     """Call ``advantage`` and compare with ``Q - V``; check it averages to 0 under pi."""
     q_in, pi_in = q.copy(), pi.copy()
-    got = as_table(call(advantage, q_in, pi_in, describe=describe), describe, q.shape)
+    got = as_array(call(advantage, q_in, pi_in, describe=describe), describe, q.shape)
     expect_unchanged(q, q_in, describe, "q")
     v = np.einsum("sa,sa->s", pi, q)
     expected = q - v[:, None] if expected is None else expected
@@ -509,7 +492,7 @@ def run_backup_pi(backup_pi: Callable, mdp: TabularMDP, q: np.ndarray, pi: np.nd
     """Call ``backup_pi`` and compare with the oracle, naming known mistakes."""
     describe = f"backup_pi({label(mdp)}, {names})"
     q_in, pi_in = q.copy(), pi.copy()
-    got = as_table(call(backup_pi, mdp, q_in, pi_in, describe=describe), describe,
+    got = as_array(call(backup_pi, mdp, q_in, pi_in, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(q, q_in, describe, "q")
     expect_unchanged(pi, pi_in, describe, "pi")
@@ -569,7 +552,7 @@ def run_backup_opt(backup_opt: Callable, mdp: TabularMDP, q: np.ndarray, name: s
     """Call ``backup_opt`` and compare with the oracle, naming known mistakes."""
     describe = f"backup_opt({label(mdp)}, {name})"
     q_in = q.copy()
-    got = as_table(call(backup_opt, mdp, q_in, describe=describe), describe,
+    got = as_array(call(backup_opt, mdp, q_in, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(q, q_in, describe, "q")
     expected = oracle_backup_opt(mdp, q) if expected is None else expected
@@ -621,8 +604,8 @@ def check_backup_opt(backup_opt: Callable, *, seed: int = 0) -> int:
     for _ in range(5):
         q1, q2 = rng.normal(size=(2, 6, 3)) * 10.0 ** rng.integers(-2, 3)
         describe = f"backup_opt({label(mdp)}, q)"
-        b1 = as_table(call(backup_opt, mdp, q1, describe=describe), describe, (6, 3))
-        b2 = as_table(call(backup_opt, mdp, q2, describe=describe), describe, (6, 3))
+        b1 = as_array(call(backup_opt, mdp, q1, describe=describe), describe, (6, 3))
+        b2 = as_array(call(backup_opt, mdp, q2, describe=describe), describe, (6, 3))
         ratio = np.abs(b1 - b2).max() / np.abs(q1 - q2).max()
         if ratio > mdp.gamma + 1e-9:
             fail(f"backup_opt is not a gamma-contraction on {label(mdp)}: for a random pair "
@@ -637,8 +620,8 @@ def run_greedy(greedy: Callable, q: np.ndarray, describe: str, atol: float | Non
     n_states, n_actions = q.shape
     q_in = q.copy()
     args = () if atol is None else (atol,)
-    got = as_table(call(greedy, q_in, *args, describe=describe), describe, q.shape,
-                   wrong_axis_hint(n_states, n_actions))
+    got = as_array(call(greedy, q_in, *args, describe=describe), describe, q.shape,
+                   hints=wrong_axis_hint(n_states, n_actions))
     expect_unchanged(q, q_in, describe, "q")
     tol = GREEDY_ATOL if atol is None else atol
     expected = oracle_greedy(q, tol) if expected_actions is None \
@@ -761,7 +744,7 @@ def run_evaluate_exact(evaluate_exact: Callable, mdp: TabularMDP, pi: np.ndarray
     """Call ``evaluate_exact`` and compare with the state-action linear solve."""
     describe = f"evaluate_exact({label(mdp)}, {name})"
     pi_in = pi.copy()
-    got = as_table(call_solve(evaluate_exact, mdp, pi_in, describe=describe, gamma=mdp.gamma),
+    got = as_array(call_solve(evaluate_exact, mdp, pi_in, describe=describe, gamma=mdp.gamma),
                    describe, (mdp.n_states, mdp.n_actions))
     expect_unchanged(pi, pi_in, describe, "pi")
     expected = oracle_q_pi(mdp, pi) if expected is None else expected
@@ -858,7 +841,7 @@ def run_evaluate_iterative(evaluate_iterative: Callable, mdp: TabularMDP, pi: np
     pi_in = pi.copy()
     q0_in = None if q0 is None else q0.copy()
     args = (mdp, pi_in, k) if q0 is None else (mdp, pi_in, k, q0_in)
-    got = as_table(call(evaluate_iterative, *args, describe=describe), describe,
+    got = as_array(call(evaluate_iterative, *args, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     if q0 is not None:
         expect_unchanged(q0, q0_in, describe, "q0")
@@ -929,7 +912,7 @@ def vi_result(result, describe: str, mdp: TabularMDP) -> tuple[np.ndarray, np.nd
         q, history = result
     except (TypeError, ValueError):
         fail(f"{describe} should return a pair (q, history), got {type(result).__name__}")
-    q = as_table(q, f"{describe}: q", (mdp.n_states, mdp.n_actions))
+    q = as_array(q, f"{describe}: q", (mdp.n_states, mdp.n_actions))
     history = np.asarray(history, dtype=np.float64)
     if history.ndim != 1 or history.shape[0] == 0:
         fail(f"{describe}: history should be a 1-D array with one change per backup, got shape "
@@ -1045,13 +1028,13 @@ def pi_result(result, describe: str, mdp: TabularMDP, max_iterations: int):
     except (TypeError, ValueError):
         fail(f"{describe} should return a triple (pi, q, history), got {type(result).__name__}")
     shape = (mdp.n_states, mdp.n_actions)
-    pi = as_table(pi, f"{describe}: pi", shape)
-    q = as_table(q, f"{describe}: q", shape)
+    pi = as_array(pi, f"{describe}: pi", shape)
+    q = as_array(q, f"{describe}: q", shape)
     if not np.isin(pi, (0.0, 1.0)).all() or not np.allclose(pi.sum(axis=1), 1.0):
         fail(f"{describe}: pi should be a one-hot policy (one 1 per row), as greedy returns")
     try:
-        history = [(as_table(p, f"{describe}: history[{i}][0]", shape),
-                    as_table(h, f"{describe}: history[{i}][1]", shape))
+        history = [(as_array(p, f"{describe}: history[{i}][0]", shape),
+                    as_array(h, f"{describe}: history[{i}][1]", shape))
                    for i, (p, h) in enumerate(history)]
     except (TypeError, ValueError):
         fail(f"{describe}: history should be a list of (pi_i, q_i) pairs, one per evaluation")

@@ -10,7 +10,8 @@ The oracles are independent of the reference solution:
   through the update rule of the lecture and compares the Q-table it gets with the student's,
   exactly. When they differ, it replays known mistakes too and names the one that matches;
 * convergence: ``Q*`` by value iteration on the env's model (``TabularMDP``) and the greedy
-  policy's exact value by a linear solve.
+  policy's exact value by a linear solve (:func:`rlcourse.mdp.optimal_q`,
+  :func:`rlcourse.mdp.evaluate_policy`).
 
 The helpers are reused by the hidden checks in ``autograder/hidden_checks/lab06.py``.
 """
@@ -25,6 +26,8 @@ import numpy as np
 
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, register
+from rlcourse.checks.toolkit import Z_TOL, fmt, worst_frequency
+from rlcourse.mdp import evaluate_policy, optimal_q
 from rlcourse.probes import (
     Draws,
     ExploringPolicy,
@@ -33,47 +36,15 @@ from rlcourse.probes import (
     RecordedLoop,
     RngUse,
     UniformBehaviour,
+    make_env,
 )
-
-Z_TOLERANCE = 5.0  # statistical checks allow 5 standard errors per action frequency
 
 # What a check hands the student's code runs where that code runs: in the notebook, or in the
 # kernel under the grader. The draws, the in-place updates and the recorded loops go through
 # probes (rlcourse.probes), which run there and answer with plain data.
 
-# ---------------------------------------------------------------------------------------------
-# Oracles on the model
-# ---------------------------------------------------------------------------------------------
-
-
-def value_iteration(mdp, tol: float = 1e-12, max_iterations: int = 100_000) -> np.ndarray:
-    """``Q*`` ``(n_states, n_actions)`` of a ``TabularMDP``: repeat ``Q <- r + gamma P max Q``.
-
-    Lab 05 builds value iteration properly; this private copy keeps lab 06 self-contained.
-    """
-    reward = mdp.expected_reward()
-    q = np.zeros((mdp.n_states, mdp.n_actions))
-    for _ in range(max_iterations):
-        q_next = reward + mdp.gamma * mdp.P @ q.max(axis=1)
-        if np.max(np.abs(q_next - q)) < tol:
-            return q_next
-        q = q_next
-    return q
-
-
-def policy_value(mdp, policy_table: np.ndarray) -> np.ndarray:
-    """``V^pi`` ``(n_states,)`` of a deterministic policy, ``(I - gamma P_pi)^-1 r_pi``."""
-    states = np.arange(mdp.n_states)
-    P_pi = mdp.P[states, policy_table]
-    r_pi = mdp.expected_reward()[states, policy_table]
-    return np.linalg.solve(np.eye(mdp.n_states) - mdp.gamma * P_pi, r_pi)
-
-
-def make_env(env_id: str, **kwargs):
-    """``gymnasium.make`` with the course's defaults."""
-    import gymnasium as gym
-
-    return gym.make(env_id, **kwargs)
+# ``Q*`` and the exact value of a policy come from the library (rlcourse.mdp), and envs from
+# the same make_env the probes use.
 
 
 # ---------------------------------------------------------------------------------------------
@@ -99,16 +70,6 @@ def draw_many(fn: Callable, args: tuple, n_draws: int, n_actions: int, seed: int
     return np.bincount(actions, minlength=n_actions), after
 
 
-def worst_deviation(counts: np.ndarray, probs: np.ndarray) -> tuple[int, float]:
-    """The action whose frequency lies most standard errors from ``probs``, and how many."""
-    n = counts.sum()
-    freq = counts / n
-    se = np.sqrt(probs * (1 - probs) / n)
-    off = np.abs(freq - probs)
-    # Where p is 0 or 1 the frequency must match it exactly.
-    z = np.where(se > 0, off / np.maximum(se, 1e-300), np.where(off > 1e-12, np.inf, 0.0))
-    worst = int(np.argmax(z))
-    return worst, float(z[worst])
 
 
 def epsilon_greedy_probs(q_values: np.ndarray, epsilon: float) -> np.ndarray:
@@ -119,31 +80,29 @@ def epsilon_greedy_probs(q_values: np.ndarray, epsilon: float) -> np.ndarray:
     return probs
 
 
-def _fmt(values: np.ndarray) -> str:
-    return np.array2string(np.asarray(values), precision=3, separator=", ")
 
 
 def check_epsilon_greedy_case(epsilon_greedy: Callable, q_values: np.ndarray, epsilon: float,
                               n_draws: int, seed: int) -> None:
     """Draw frequencies of ``epsilon_greedy`` must match the exact distribution (5 SE)."""
     n = q_values.shape[0]
-    describe = f"epsilon_greedy(q_values={_fmt(q_values)}, epsilon={epsilon}, rng)"
+    describe = f"epsilon_greedy(q_values={fmt(q_values)}, epsilon={epsilon}, rng)"
     counts, (after, _) = draw_many(epsilon_greedy, (q_values, epsilon), n_draws, n, seed,
                                    describe)
     if not np.array_equal(after, q_values):
         fail(f"{describe} changed q_values; read the row, don't modify it")
     probs = epsilon_greedy_probs(q_values, epsilon)
-    action, z = worst_deviation(counts, probs)
-    if z <= Z_TOLERANCE:
+    action, z = worst_frequency(counts, probs)
+    if z <= Z_TOL:
         return
     greedy = int(np.argmax(q_values))
     freq = counts / n_draws
     where = (f"over {n_draws} draws action {action} came up {freq[action]:.4f} of the time; "
-             f"it should be {probs[action]:.4f} (±{Z_TOLERANCE:g} standard errors = "
-             f"±{Z_TOLERANCE * math.sqrt(probs[action] * (1 - probs[action]) / n_draws):.4f})")
+             f"it should be {probs[action]:.4f} (±{Z_TOL:g} standard errors = "
+             f"±{Z_TOL * math.sqrt(probs[action] * (1 - probs[action]) / n_draws):.4f})")
 
     def near(p: float) -> bool:  # is the greedy action's frequency within 5 SE of p?
-        return abs(freq[greedy] - p) <= Z_TOLERANCE * math.sqrt(max(p * (1 - p), 1e-12) / n_draws)
+        return abs(freq[greedy] - p) <= Z_TOL * math.sqrt(max(p * (1 - p), 1e-12) / n_draws)
 
     if near(epsilon + (1 - epsilon) / n) and not near(probs[greedy]):
         fail(f"{describe} explores with probability 1 - epsilon instead of epsilon: {where}. "
@@ -191,7 +150,7 @@ def check_epsilon_greedy(epsilon_greedy: Callable, *, seed: int = 0) -> int:
     n += 1
     q_values = rng.normal(size=4)
     check_uses_rng(epsilon_greedy, (q_values, 0.5),
-                   f"epsilon_greedy(q_values={_fmt(q_values)}, epsilon=0.5, rng)", seed)
+                   f"epsilon_greedy(q_values={fmt(q_values)}, epsilon=0.5, rng)", seed)
     return n + 1
 
 
@@ -206,7 +165,7 @@ def check_boltzmann_probs_case(boltzmann_probs: Callable, q_values: np.ndarray,
                                temperature: float) -> None:
     """``boltzmann_probs`` must equal the softmax oracle, and be finite."""
     n = q_values.shape[0]
-    describe = f"boltzmann_probs(q_values={_fmt(q_values)}, temperature={temperature})"
+    describe = f"boltzmann_probs(q_values={fmt(q_values)}, temperature={temperature})"
     probs, (after, _) = call(in_kernel(Mutates(boltzmann_probs, (q_values, temperature))).run,
                              describe=describe)
     if not np.array_equal(after, q_values):
@@ -216,31 +175,31 @@ def check_boltzmann_probs_case(boltzmann_probs: Callable, q_values: np.ndarray,
         fail(f"{describe} should return probabilities of shape ({n},), got {probs.shape}")
     expected = softmax_oracle(q_values, temperature)
     if not np.isfinite(probs).all():
-        fail(f"{describe} returned {_fmt(probs)}, which is not finite: exp(q / temperature) "
+        fail(f"{describe} returned {fmt(probs)}, which is not finite: exp(q / temperature) "
              "overflowed. Subtract max(q_values) before exponentiating; the softmax is the same "
              "and the largest exponent becomes 0")
     if np.allclose(probs, expected, atol=1e-10, rtol=1e-8):
         return
     if not math.isclose(probs.sum(), 1.0, abs_tol=1e-9):
-        fail(f"{describe} returned {_fmt(probs)}, which sums to {probs.sum():.6g}; divide by "
+        fail(f"{describe} returned {fmt(probs)}, which sums to {probs.sum():.6g}; divide by "
              "the sum of the weights")
     scaled = softmax_oracle(q_values * temperature**2, temperature)  # softmax(q * tau)
     if temperature != 1 and np.allclose(probs, scaled, atol=1e-10, rtol=1e-8):
-        fail(f"{describe} returned {_fmt(probs)}: that is softmax(q * temperature). Divide by "
-             f"the temperature, softmax(q / temperature) = {_fmt(expected)}")
-    fail(f"{describe} returned {_fmt(probs)}, expected softmax(q / temperature) = "
-         f"{_fmt(expected)}")
+        fail(f"{describe} returned {fmt(probs)}: that is softmax(q * temperature). Divide by "
+             f"the temperature, softmax(q / temperature) = {fmt(expected)}")
+    fail(f"{describe} returned {fmt(probs)}, expected softmax(q / temperature) = "
+         f"{fmt(expected)}")
 
 
 def check_boltzmann_draws(boltzmann: Callable, q_values: np.ndarray, temperature: float,
                           n_draws: int, seed: int) -> None:
     """Draw frequencies of ``boltzmann`` must match the softmax oracle (5 SE)."""
     n = q_values.shape[0]
-    describe = f"boltzmann(q_values={_fmt(q_values)}, temperature={temperature}, rng)"
+    describe = f"boltzmann(q_values={fmt(q_values)}, temperature={temperature}, rng)"
     counts, _ = draw_many(boltzmann, (q_values, temperature), n_draws, n, seed, describe)
     probs = softmax_oracle(q_values, temperature)
-    action, z = worst_deviation(counts, probs)
-    if z <= Z_TOLERANCE:
+    action, z = worst_frequency(counts, probs)
+    if z <= Z_TOL:
         return
     freq = counts / n_draws
     hint = ("Taking the argmax is greedy: draw from the probabilities, "
@@ -248,9 +207,9 @@ def check_boltzmann_draws(boltzmann: Callable, q_values: np.ndarray, temperature
             if counts[int(np.argmax(q_values))] == n_draws else
             "draw from boltzmann_probs(q_values, temperature), for example with "
             "rng.choice(n, p=...)")
-    fail(f"{describe}: over {n_draws} draws the action frequencies are {_fmt(freq)}, but the "
-         f"probabilities are {_fmt(probs)} (action {action} is {z:.1f} standard errors off; "
-         f"{Z_TOLERANCE:g} are allowed). {hint}")
+    fail(f"{describe}: over {n_draws} draws the action frequencies are {fmt(freq)}, but the "
+         f"probabilities are {fmt(probs)} (action {action} is {z:.1f} standard errors off; "
+         f"{Z_TOL:g} are allowed). {hint}")
 
 
 @register("lab06.boltzmann")
@@ -270,7 +229,7 @@ def check_boltzmann(boltzmann_probs: Callable, boltzmann: Callable, *, seed: int
         n += 1
     q_values = rng.normal(size=4)
     check_uses_rng(boltzmann, (q_values, 1.0),
-                   f"boltzmann(q_values={_fmt(q_values)}, temperature=1.0, rng)", seed)
+                   f"boltzmann(q_values={fmt(q_values)}, temperature=1.0, rng)", seed)
     return n + 1
 
 
@@ -718,8 +677,8 @@ def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
         if shown_wrong:
             step, shown, expected = shown_wrong[0]
             fail(f"{describe}: before step {step.t} the agent was in state {step.obs}, but "
-                 f"behaviour was shown {_fmt(shown)} instead of q[{step.obs}] = "
-                 f"{_fmt(expected)}. After each step continue from next_obs (obs = next_obs), "
+                 f"behaviour was shown {fmt(shown)} instead of q[{step.obs}] = "
+                 f"{fmt(expected)}. After each step continue from next_obs (obs = next_obs), "
                  "and pass q[obs] as it is now")
         bad = np.argwhere(~np.isclose(fields["q"], q, rtol=1e-7, atol=1e-9))[0]
         s, a = int(bad[0]), int(bad[1])
@@ -742,7 +701,7 @@ def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
     if got_returns.shape != returns.shape or not np.allclose(got_returns, returns):
         fail(f"{describe}: episode_returns has {got_returns.shape[0]} entries; the log shows "
              f"{returns.shape[0]} episodes that ended (terminated or truncated) with returns "
-             f"starting {_fmt(returns[:5])}. Record the undiscounted return of each one that "
+             f"starting {fmt(returns[:5])}. Record the undiscounted return of each one that "
              "ends; leave out the one still running when the budget is spent")
     got_ends = fields["episode_ends"].ravel()
     if got_ends.shape != ends.shape or not np.array_equal(got_ends, ends):
@@ -814,9 +773,9 @@ def lake_gap(q_learning: Callable, seed: int, n_steps: int) -> tuple[float, floa
     finally:
         env.close()
     fields = _result_fields(result, describe, mdp.n_states, mdp.n_actions)
-    q_opt = value_iteration(mdp)
+    q_opt = optimal_q(mdp)
     v_opt = float(mdp.initial @ q_opt.max(axis=1))
-    v_greedy = float(mdp.initial @ policy_value(mdp, fields["q"].argmax(axis=1)))
+    v_greedy = float(mdp.initial @ evaluate_policy(mdp, fields["q"].argmax(axis=1))[0])
     error = float(np.abs(fields["q"] - q_opt)[~mdp.terminal].max())
     return v_opt - v_greedy, v_greedy, error, describe
 

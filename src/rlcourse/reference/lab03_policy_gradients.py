@@ -14,7 +14,7 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from rlcourse.mdp import TabularMDP, softmax_policy
+from rlcourse.mdp import softmax_policy
 from rlcourse.policies import CategoricalPolicy, GaussianPolicy, mlp
 from rlcourse.sampling import Batch
 
