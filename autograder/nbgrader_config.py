@@ -17,7 +17,8 @@ root = Path(os.environ.get("RLCOURSE_COURSE_ROOT", Path(__file__).resolve().pare
 c.CourseDirectory.root = str(root)
 c.CourseDirectory.source_directory = "solutions"
 c.CourseDirectory.release_directory = "labs"
-c.CourseDirectory.db_url = os.environ.get("RLCOURSE_GRADEBOOK", f"sqlite:///{root / 'gradebook.db'}")
+c.CourseDirectory.db_url = os.environ.get("RLCOURSE_GRADEBOOK",
+                                          f"sqlite:///{root / 'gradebook.db'}")
 c.CourseDirectory.ignore = [".ipynb_checkpoints", "*.pyc", "__pycache__", "feedback", ".DS_Store"]
 
 c.ClearSolutions.code_stub = {"python": "# YOUR CODE HERE\nraise NotImplementedError()"}

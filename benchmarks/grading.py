@@ -66,8 +66,8 @@ def main() -> None:
                    "RLCOURSE_GRADEBOOK": f"sqlite:///{course / 'gb.db'}",
                    "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}"}
             nbgrader = str(Path(sys.executable).parent / "nbgrader")
-            subprocess.run([nbgrader, "generate_assignment", LAB, "--force"], cwd=REPO / "autograder",
-                           env=env, check=True, capture_output=True)
+            subprocess.run([nbgrader, "generate_assignment", LAB, "--force"],
+                           cwd=REPO / "autograder", env=env, check=True, capture_output=True)
             start = time.perf_counter()
             subprocess.run([nbgrader, "autograde", LAB, "--force"], cwd=REPO / "autograder",
                            env=env, check=True, capture_output=True)

@@ -150,7 +150,8 @@ def run_one(algo: str, seed: int, steps: int, threads: int, eval_episodes: int) 
         result = vpg(env, steps, steps_per_batch=4000, seed=seed, progress=False)
         train_s = time.perf_counter() - start
         history = result.history
-        first = [s for s, r in zip(history["steps"], history["mean_return"]) if r >= THRESHOLD]
+        first = [s for s, r in zip(history["steps"], history["mean_return"], strict=True)
+                 if r >= THRESHOLD]
         extra["batch_rule"] = float(first[0]) if first else math.inf
         policy = result.policy
         act = policy.act

@@ -8,8 +8,8 @@ A refactor of the checks must not change a grade. Run this before and after, and
     python -m tests.catalogue_grades --compare before/lab06_sampled_backups.tsv \
         after/lab06_sampled_backups.tsv
 
-Each row is ``submission, cell, points, max, status, message, flags``; the submission is ``reference``,
-``blank`` or ``m07 <mutant name>``.
+Each row is ``submission, cell, points, max, status, message, flags``; the submission is
+``reference``, ``blank`` or ``m07 <mutant name>``.
 """
 
 from __future__ import annotations

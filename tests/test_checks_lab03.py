@@ -103,6 +103,7 @@ def test_each_trick_lowers_the_gradient_variance_on_cartpole(policy):
     W = np.zeros((4, 2)) if policy == "random" else reference.GOOD_W
     variances, batch = reference.cartpole_variances(W, 150, seed=3)
     ratios = variances / variances[0]
-    assert (np.diff(ratios) < 0).all(), dict(zip(reference.ESTIMATORS, ratios.round(4), strict=True))
+    assert (np.diff(ratios) < 0).all(), \
+        dict(zip(reference.ESTIMATORS, ratios.round(4), strict=True))
     if policy == "good":
         assert batch.episode_returns.mean() > 100

@@ -48,7 +48,8 @@ def test_the_running_environment_matches_the_pins():
     assert sys.version_info[:2] == (3, 11)
     for name, version in requirement_pins().items():
         installed = metadata.version(name)
-        assert installed.split("+")[0] == version, f"{name}: pinned {version}, installed {installed}"
+        assert installed.split("+")[0] == version, \
+            f"{name}: pinned {version}, installed {installed}"
 
 
 def test_pyproject_pins_no_versions():

@@ -67,7 +67,7 @@ def wrong_rollout_with(prefix: str) -> dict:
 
 
 def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
-    """name -> (submission, expectation). Expectations: 'score', or per-cell 'cells' scores,
+    """Name -> (submission, expectation). Expectations: 'score', or per-cell 'cells' scores,
     'error' substring, 'flag' substring, 'problem' substring."""
     cases: dict[str, tuple[dict | bytes, dict]] = {}
     cases["reference"] = (solution(), {"score": FULL})

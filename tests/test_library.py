@@ -38,7 +38,8 @@ def test_terminal_states_absorb_with_zero_reward():
 
 
 def test_random_mdp_is_reproducible_and_respects_branching():
-    a, b = TabularMDP.random(6, 2, seed=3, branching=2), TabularMDP.random(6, 2, seed=3, branching=2)
+    a = TabularMDP.random(6, 2, seed=3, branching=2)
+    b = TabularMDP.random(6, 2, seed=3, branching=2)
     np.testing.assert_array_equal(a.P, b.P)
     assert ((a.P > 0).sum(axis=2) <= 2).all()
     assert not np.array_equal(a.P, TabularMDP.random(6, 2, seed=4, branching=2).P)

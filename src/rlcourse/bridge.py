@@ -517,6 +517,7 @@ class RemoteCallable:
         return {"name": self.name}
 
     def __call__(self, *args, **kwargs):
+        """Call it in the kernel; the answer comes back decoded as plain data."""
         return self.bridge.request({"op": "call", "target": self._target()}, args, kwargs)
 
     def gradient(self, params: tuple, method: str, method_args: tuple,
@@ -540,6 +541,7 @@ class RemoteObject:
 
     @property
     def handle(self) -> int:
+        """The kernel's id for the object."""
         return self._handle
 
     def __getattr__(self, name: str) -> RemoteCallable:
@@ -631,6 +633,7 @@ class LoopbackBridge(BridgeBase):
         self.namespace = namespace
 
     def send(self, request: dict) -> dict:
+        """Answer ``request`` in this process, through JSON both ways, as a kernel would."""
         wire = json.loads(json.dumps(request))
         reply = json.dumps(handle_request(wire, self.namespace))
         if len(reply) > MAX_REPLY_BYTES:

@@ -43,7 +43,8 @@ def exported_source(notebook: Path, root: Path) -> str | None:
         raise ValueError(f"cannot read notebook {notebook}: {exc}") from exc
     chunks = []
     for cell in nb.get("cells", []):
-        if cell.get("cell_type") != "code" or "export" not in cell.get("metadata", {}).get("tags", []):
+        tags = cell.get("metadata", {}).get("tags", [])
+        if cell.get("cell_type") != "code" or "export" not in tags:
             continue
         source = "".join(cell["source"]) if isinstance(cell["source"], list) else cell["source"]
         lines = [line for line in source.splitlines() if line.strip() not in MARKERS]
@@ -78,6 +79,7 @@ def export_all(root: Path, check: bool = False) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Command line: write (or with ``--check``, only compare) the reference modules."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="only report stale modules")
     parser.add_argument("--root", type=Path, default=repo_root(), help="the course checkout")

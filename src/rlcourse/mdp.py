@@ -87,7 +87,8 @@ class TabularMDP(Portable):
         R[terminal] = 0.0
         if self.initial is None:
             initial = (~terminal).astype(np.float64)
-            initial = initial / initial.sum() if initial.sum() > 0 else np.full(n_states, 1 / n_states)
+            initial = initial / initial.sum() if initial.sum() > 0 else \
+                np.full(n_states, 1 / n_states)
         else:
             initial = _as_float_array("initial", self.initial, 1)
             if initial.shape != (n_states,) or not np.isclose(initial.sum(), 1.0):

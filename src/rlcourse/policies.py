@@ -54,4 +54,5 @@ class RandomPolicy:
         self.space.seed(seed)
 
     def __call__(self, obs):
+        """A random action from the action space, whatever ``obs`` is."""
         return self.space.sample()

@@ -76,7 +76,8 @@ class CheckError(AssertionError):
         return [f"\x1b[31mCheckError\x1b[0m: {self}"]
 
 
-def register(name: str, *, hidden: bool = False) -> Callable[[Callable[..., int]], Callable[..., int]]:
+def register(name: str, *,
+             hidden: bool = False) -> Callable[[Callable[..., int]], Callable[..., int]]:
     """Register a check function under ``name``.
 
     The function takes the student's callables and a keyword ``seed``; it returns the number
@@ -223,7 +224,8 @@ def _load(name: str, hidden: bool) -> Callable[..., int]:
             try:
                 importlib.import_module(f"rlcourse.checks.{lab}")
             except ModuleNotFoundError as exc:
-                raise LookupError(f"there are no checks for {lab!r} (looking for {name!r})") from exc
+                raise LookupError(
+                    f"there are no checks for {lab!r} (looking for {name!r})") from exc
         table = _VISIBLE
     if name not in table:
         known = ", ".join(sorted(k for k in table if k.startswith(lab + "."))) or "none"

@@ -251,7 +251,8 @@ def check_rollout(rollout: Callable, *, seed: int = 0) -> int:
         for k in range(3)
     }
     if len(starts) < 3:
-        fail(f"rollout on CartPole-v1 with seeds {s}, {s + 1}, {s + 2} started from the same state; "
+        fail(f"rollout on CartPole-v1 with seeds {s}, {s + 1}, {s + 2} started from the same "
+             "state; "
              "pass seed to env.reset(seed=seed)")
     n += 3
     return n
@@ -286,6 +287,7 @@ def exact_finite_horizon_return(env_id: str, policy_table: np.ndarray, horizon: 
 
 
 def estimate_pair(result, describe: str) -> tuple[float, float]:
+    """``estimate_return``'s answer as ``(mean, stderr)`` floats; fail naming what is off."""
     try:
         mean, stderr = result
         return float(mean), float(stderr)
@@ -302,7 +304,8 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
 
     # Which episodes were run: seeds s, s+1, ..., s+n-1.
     env = _seed_recording_env("CartPole-v1")
-    describe = f"estimate_return(CartPole-v1, balancing_policy, n_episodes=5, max_steps=50, seed={s})"
+    describe = ("estimate_return(CartPole-v1, balancing_policy, n_episodes=5, max_steps=50, "
+                f"seed={s})")
     try:
         mean, stderr = estimate_pair(
             call(estimate_return, env, balancing_policy, 5, 50, s, describe=describe), describe
@@ -370,6 +373,7 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
 
 
 def compare_tensors(got, expected, describe: str, formula: str, atol: float = 1e-6) -> None:
+    """Fail unless ``got`` is finite and close to ``expected``; the message shows ``formula``."""
     import torch
 
     if not torch.isfinite(got).all():
@@ -457,7 +461,8 @@ def check_categorical(Categorical: Callable, *, seed: int = 0) -> int:
              "Subtract the max before exponentiating: " + formula)
     describe = "Categorical(logits of size 1000).entropy()"
     got = as_tensor(call(dist.entropy, describe=describe), describe, (2,))
-    compare_tensors(got, reference.entropy(), describe, "Compute pi(a) log pi(a) from log-probabilities.")
+    compare_tensors(got, reference.entropy(), describe,
+                    "Compute pi(a) log pi(a) from log-probabilities.")
     n += 2
 
     # Sampling: shape, dtype, reproducibility and frequencies.
@@ -514,7 +519,8 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
     mean = torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
     log_std = torch.log(torch.tensor([0.5, 2.0, 1.0], dtype=torch.float64))
     batch_mean = mean.expand(20000, 3)
-    dist = call(DiagGaussian, batch_mean, log_std, describe="DiagGaussian(mean (20000, 3), log_std (3,))")
+    dist = call(DiagGaussian, batch_mean, log_std,
+                describe="DiagGaussian(mean (20000, 3), log_std (3,))")
     describe = "DiagGaussian(mean (20000, 3), log_std (3,)).sample(generator)"
     draws = as_tensor(call(dist.sample, generator=torch.Generator().manual_seed(seed),
                          describe=describe), describe, (20000, 3))
@@ -547,6 +553,7 @@ def check_diag_gaussian(DiagGaussian: Callable, *, seed: int = 0) -> int:
 
 
 def cem_fields(result, describe: str, dim: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """A CEM result's ``(mean, std, history)``, with their shapes checked."""
     for attr in ("mean", "std", "history"):
         if not hasattr(result, attr):
             fail(f"{describe} should return a CEMResult(mean=..., std=..., history=...), got "

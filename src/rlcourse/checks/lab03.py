@@ -77,6 +77,7 @@ def episode_ranges(ends: np.ndarray) -> list[tuple[int, int]]:
 
 
 def describe_boundaries(batch: Batch) -> str:
+    """How a batch's episodes end, for a message: lengths and terminated or truncated."""
     parts = []
     for first, last in episode_ranges(batch.ends):
         how = "terminated" if batch.terminated[last] else "truncated"
@@ -115,6 +116,7 @@ def fd_trajectory_score(mdp, logits, states, actions, next_states, eps=1e-6) -> 
 
 
 def score_mistakes(logits, states, actions) -> list[tuple[np.ndarray, str]]:
+    """What known mistakes give for the trajectory score, each with the message naming it."""
     pi = softmax_policy(logits)
     n_actions = logits.shape[1]
     per_step = np.eye(n_actions)[actions] - pi[states]
@@ -137,6 +139,7 @@ def score_mistakes(logits, states, actions) -> list[tuple[np.ndarray, str]]:
 
 def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np.ndarray,
                          states, actions, next_states, what: str) -> None:
+    """Compare ``trajectory_score`` with the finite differences of ``log p(tau)``."""
     states, actions = np.asarray(states, dtype=np.int64), np.asarray(actions, dtype=np.int64)
     describe = (f"trajectory_score(logits {logits.shape}, states={states.tolist()}, "
                 f"actions={actions.tolist()}) ({what})")
@@ -194,6 +197,7 @@ def returns_per_step(batch: Batch) -> np.ndarray:
 
 def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.ndarray,
                     batch: Batch, weights: np.ndarray, what: str) -> np.ndarray:
+    """Call ``tabular_pg_estimate`` and read its answer as a ``logits``-shaped array."""
     describe = (f"tabular_pg_estimate(logits {logits.shape}, batch of {batch.n_episodes} "
                 f"episodes and {len(batch)} steps, weights {what})")
     got = as_array(call(tabular_pg_estimate, logits.copy(), batch, weights.copy(),
@@ -256,6 +260,7 @@ def rtg_definition(batch: Batch, gamma: float) -> np.ndarray:
 
 
 def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
+    """What known mistakes give for the reward-to-go, each with the message naming it."""
     rewards = np.asarray(batch.rewards)
     T = len(rewards)
     no_reset = np.array([sum(gamma ** (u - t) * rewards[u] for u in range(t, T)) for t in range(T)])
@@ -281,6 +286,7 @@ def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
 
 def run_returns(fn: Callable, name: str, batch: Batch, gamma: float | None, what: str,
                 want: np.ndarray, mistakes: list) -> None:
+    """Call a per-step returns function and judge it against ``want`` and ``mistakes``."""
     args = [a.copy() for a in _step_arrays(batch)]
     shown = "" if gamma is None else f", gamma={gamma}"
     describe = f"{name}(rewards, terminated, truncated{shown}) on {what}"
@@ -420,6 +426,7 @@ def group_means(keys: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, extra: tuple,
                  key: np.ndarray, key_name: str) -> np.ndarray:
+    """Call a baseline function and read its per-step answer."""
     shown = "".join(", " + str(e) for e in extra)
     describe = f"{name}(batch of {len(batch)} steps, returns{shown})"
     got = as_array(call(fn, batch, returns.copy(), *extra, describe=describe), describe,
@@ -530,6 +537,7 @@ def value_batch(rng: np.random.Generator, lengths=(3, 4, 1, 3), kinds="tTtc") ->
 
 
 def deltas_definition(batch, values, next_values, gamma) -> np.ndarray:
+    """The TD residuals written as their definition, one step at a time."""
     return np.array([batch.rewards[t] + (0.0 if batch.terminated[t] else gamma * next_values[t])
                      - values[t] for t in range(len(batch))])
 
@@ -552,6 +560,7 @@ def gae_definition(batch, values, next_values, gamma, lam, *, decay: float | Non
 
 
 def kstep_definition(batch, values, next_values, gamma, k) -> np.ndarray:
+    """The k-step advantages written as their definition, episode by episode."""
     out = np.zeros(len(batch))
     for first, last in episode_ranges(batch.ends):
         for t in range(first, last + 1):
@@ -591,6 +600,7 @@ def advantage_mistakes(batch, values, next_values, gamma, solver) -> list[tuple[
 
 def run_advantage(fn: Callable, name: str, batch: Batch, values, next_values, extra: tuple,
                   shown: str, want: np.ndarray, mistakes: list) -> None:
+    """Call an advantage function and judge it against ``want`` and ``mistakes``."""
     rewards, terminated, truncated = _step_arrays(batch)
     if name == "td_residuals":
         args = (rewards.copy(), values.copy(), next_values.copy(), terminated.copy())
@@ -819,6 +829,7 @@ def check_collect_batch(collect_batch: Callable, *, seed: int = 0) -> int:
 
 def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, seed: int,
             threshold: float, eval_episodes: int, eval_threshold: float, **kwargs) -> None:
+    """Train with the student's ``vpg`` and check its history and its final policy."""
     import gymnasium as gym
 
     env = gym.make(env_id)

@@ -582,6 +582,7 @@ class LoopCase:
     state_rewards: bool = False
 
     def label(self, loop: str) -> str:
+        """The call as messages show it."""
         policy = "policy" if loop == "sarsa" else "behaviour"
         details = [f"{k}={v}" for k, v in self.env_kwargs.items()]
         if self.end_probability:

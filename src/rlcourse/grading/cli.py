@@ -186,6 +186,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The ``rlcourse-grade`` command line."""
     parser = argparse.ArgumentParser(prog="rlcourse-grade", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     one = sub.add_parser("one", help="grade one notebook into one result JSON")

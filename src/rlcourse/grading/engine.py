@@ -348,7 +348,8 @@ class KernelBridge(BridgeBase):
                 return answer
         if result.refused:
             raise BridgeError(reply_too_large(result.refused[0]))
-        raise BridgeError("the kernel gave no answer" + (f" ({result.error})" if result.error else ""))
+        raise BridgeError("the kernel gave no answer" +
+                          (f" ({result.error})" if result.error else ""))
 
 
 def _sha256(path: Path) -> str:

@@ -100,15 +100,18 @@ def feedback_html(result: dict) -> str:
     if result["error"] or result["problems"]:
         items = "".join(f"<li>{e(p)}</li>" for p in
                         ([result["error"]] if result["error"] else []) + result["problems"])
-        notes = f'<section class="problems"><h2>About your submission</h2><ul>{items}</ul></section>'
+        notes = ('<section class="problems"><h2>About your submission</h2>'
+                 f'<ul>{items}</ul></section>')
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <title>{e(result["lab"])}: feedback for {e(result["student"])}</title>
 <style>
-body {{ font-family: system-ui, sans-serif; max-width: 52rem; margin: 2rem auto; line-height: 1.4; }}
+body {{ font-family: system-ui, sans-serif; max-width: 52rem; margin: 2rem auto;
+       line-height: 1.4; }}
 .test {{ border-left: 6px solid #999; padding: 0.2rem 1rem; margin: 1rem 0; background: #fafafa; }}
 .passed {{ border-color: #2e7d32; }} .failed {{ border-color: #c62828; }}
-.points {{ float: right; font-weight: normal; }} .problems {{ background: #fff8e1; padding: 0.5rem 1rem; }}
+.points {{ float: right; font-weight: normal; }}
+.problems {{ background: #fff8e1; padding: 0.5rem 1rem; }}
 li {{ white-space: pre-wrap; }}
 </style></head>
 <body><h1>{e(result["lab"])}: {result["score"]:g} / {result["max_score"]:g}</h1>
@@ -120,6 +123,7 @@ li {{ white-space: pre-wrap; }}
 
 
 def write_feedback(results: list[dict], folder: Path) -> None:
+    """One feedback page per student, ``folder/<student>.html``."""
     for r in results:
         _atomic_write(folder / f"{safe_name(r['student'])}.html", feedback_html(r))
 

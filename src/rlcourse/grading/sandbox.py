@@ -85,7 +85,7 @@ class CellResult:
 
 
 def folders_to_hidden(path: Path, hidden: list[Path]) -> list[str]:
-    """bwrap arguments that recreate, traversable, the folders between a hidden folder and
+    """Bwrap arguments that recreate, traversable, the folders between a hidden folder and
     ``path`` (which is bound back inside it)."""
     out = []
     for top in hidden:
@@ -252,6 +252,7 @@ class _HostedKernel:
         self.km, self.kc = km, kc
 
     def shutdown(self) -> None:
+        """Stop the kernel and close its channels and log."""
         if self._log is not None:
             self._log.close()
             self._log = None
@@ -266,6 +267,7 @@ class _HostedKernel:
             self.km = None
 
     def alive(self) -> bool:
+        """Whether the kernel is running."""
         return self.km is not None and self.km.is_alive()
 
     def execute(self, code: str, timeout: float, keep: str | None) -> CellResult:
@@ -544,6 +546,7 @@ class SandboxedKernel:
         self._started = True
 
     def shutdown(self) -> None:
+        """Ask the host to stop the kernel, and kill both if they linger."""
         if self._host is not None and self._host.poll() is None:
             try:
                 _write_frame(self._host.stdin, {"op": "exit"})
@@ -553,6 +556,7 @@ class SandboxedKernel:
         self._kill_host()
 
     def alive(self) -> bool:
+        """Whether the kernel is running, as its host sees it."""
         if not self._started:
             return False
         answer = self._ask({"op": "alive"}, 30)

@@ -78,7 +78,8 @@ def estimate_return(env: gym.Env, policy, n_episodes: int, max_steps: int,
     Returns:
         ``(mean, stderr)``: the average total reward and ``std(ddof=1) / sqrt(n_episodes)``.
     """
-    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) or n_episodes < 2:
+    if isinstance(n_episodes, bool) or not isinstance(n_episodes, (int, np.integer)) \
+            or n_episodes < 2:
         raise ValueError(f"n_episodes must be an int >= 2, got {n_episodes!r}")
     returns = np.array([rollout(env, policy, max_steps, seed + i).total_reward
                         for i in range(n_episodes)])
@@ -155,7 +156,7 @@ class DiagGaussian:
 def mlp(sizes: list[int], activation: type[nn.Module] = nn.Tanh) -> nn.Sequential:
     """A fully connected network ``sizes[0] -> ... -> sizes[-1]``, no activation at the end."""
     layers: list[nn.Module] = []
-    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
         layers.append(nn.Linear(n_in, n_out))
         if i < len(sizes) - 2:
             layers.append(activation())

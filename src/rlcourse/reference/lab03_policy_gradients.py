@@ -490,10 +490,12 @@ def cartpole_variances(W, n_episodes, seed):
     """Variances of the seven estimators for the linear policy ``W``, and the batch used."""
     env = gym.make("CartPole-v1")
     policy = LinearSoftmaxPolicy(W, seed=seed)
-    value = fitted_value(collect_episodes(env, policy, n_episodes, seed + 1), seed)  # other episodes
+    # V is fitted on other episodes than the ones whose gradient it baselines.
+    value = fitted_value(collect_episodes(env, policy, n_episodes, seed + 1), seed)
     batch = collect_episodes(env, policy, n_episodes, seed)
     env.close()
-    scores = batch.obs[:, :, None] * (np.eye(2)[batch.actions] - policy.probs(batch.obs))[:, None, :]
+    onehot_minus_probs = np.eye(2)[batch.actions] - policy.probs(batch.obs)
+    scores = batch.obs[:, :, None] * onehot_minus_probs[:, None, :]
     variances = []
     for weights in estimator_weights(batch, value(batch.obs), value(batch.next_obs)):
         g = episode_sums(scores * weights[:, None, None], batch).reshape(batch.n_episodes, -1)
