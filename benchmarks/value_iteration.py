@@ -36,11 +36,10 @@ import time  # noqa: E402
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rlcourse.mdp import TabularMDP  # noqa: E402
+from rlcourse.mdp import TabularMDP, one_hot  # noqa: E402
 from rlcourse.reference.lab05_bellman import (  # noqa: E402
     evaluate_exact,
     greedy,
-    one_hot,
     value_iteration,
 )
 

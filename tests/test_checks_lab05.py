@@ -8,7 +8,7 @@ import pytest
 
 from rlcourse.checks import lab05 as checks
 from rlcourse.checks import run_check
-from rlcourse.mdp import TabularMDP
+from rlcourse.mdp import TabularMDP, make_gridworld, one_hot, run_episodes
 from rlcourse.reference import lab05_bellman as reference
 
 
@@ -115,7 +115,7 @@ def test_greedy_policy_of_frozen_lake_succeeds_as_published():
     q, _ = reference.value_iteration(mdp, tol=1e-10)
     actions = reference.greedy(q).argmax(axis=1)
     assert checks.exact_success(mdp, actions, 100) == pytest.approx(0.7402, abs=1e-4)
-    returns, lengths = reference.run_episodes(mdp, reference.greedy(q), 10_000, 100, seed=0)
+    returns, lengths = run_episodes(mdp, reference.greedy(q), 10_000, 100, seed=0)
     assert abs(returns.mean() - 0.7402) < 4 * np.sqrt(0.74 * 0.26 / 10_000)
     assert lengths.max() <= 100
     deterministic = checks.frozen_lake("4x4", gamma=0.99, slippery=False)
@@ -126,7 +126,7 @@ def test_greedy_policy_of_frozen_lake_succeeds_as_published():
 
 def test_gridworld_matches_the_textbook_utilities():
     """Russell and Norvig's 4x3 world (0.8 / 0.1 / 0.1, step -0.04, gamma = 1)."""
-    mdp = reference.make_gridworld(["...G", ".#.P", "S..."], slip=0.2, step_reward=-0.04,
+    mdp = make_gridworld(["...G", ".#.P", "S..."], slip=0.2, step_reward=-0.04,
                                    gamma=1.0)
     q, _ = reference.value_iteration(mdp, tol=1e-12)
     v = np.where(mdp.terminal, np.nan, q.max(axis=1)).reshape(3, 4)
@@ -142,7 +142,7 @@ def test_the_sampler_matches_the_exact_success_probability():
     exact = checks.exact_success(mdp, actions, 50)
     stderr = np.sqrt(exact * (1 - exact) / 20_000)
     assert abs(checks.sampled_success(mdp, actions, 20_000, 50, seed=0) - exact) < 4 * stderr
-    returns, _ = reference.run_episodes(mdp, reference.one_hot(actions, 4), 20_000, 50, seed=1)
+    returns, _ = run_episodes(mdp, one_hot(actions, 4), 20_000, 50, seed=1)
     assert abs(returns.mean() - exact) < 4 * stderr
 
 

@@ -12,6 +12,11 @@ A :class:`TabularMDP` holds the whole model of a finite, discounted MDP (lecture
 * ``initial[s]``: the initial-state distribution mu (S 18:21 calls it the start distribution).
 
 Later labs (05, 06) run Bellman backups on these arrays, vectorized with numpy.
+
+Also here, once, the oracles the checks and lectures share: :func:`evaluate_policy` (``V^pi``
+and ``Q^pi`` by a linear solve), :func:`optimal_q` (``Q*`` by value iteration) and
+:func:`exact_policy_gradient`; and the helpers of labs 05 and 06: policies as tables
+(:func:`one_hot`, :func:`uniform_policy`), :func:`make_gridworld` and :func:`run_episodes`.
 """
 
 from __future__ import annotations
@@ -22,8 +27,10 @@ import numpy as np
 
 from rlcourse.portable import Portable
 
-__all__ = ["TabularMDP", "exact_policy_gradient", "policy_values", "sample_episodes",
-           "softmax_policy", "state_visitation", "tiny_mdp"]
+__all__ = ["ACTIONS", "TabularMDP", "as_policy", "as_values", "evaluate_policy",
+           "exact_policy_gradient", "make_gridworld", "one_hot", "optimal_q", "policy_values",
+           "run_episodes", "sample_episodes", "softmax_policy", "state_visitation", "tiny_mdp",
+           "uniform_policy"]
 
 
 def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
@@ -445,3 +452,130 @@ def sample_episodes(mdp: TabularMDP, logits: np.ndarray, n_episodes: int,
                  next_obs=flat["next_obs"].astype(np.int64),
                  timesteps=flat["timesteps"].astype(np.int64),
                  episode_returns=np.asarray(episode_returns, dtype=np.float64))
+
+
+# ---------------------------------------------------------------------------------------------
+# Policies as tables, a gridworld, and episodes sampled from the model (labs and lectures 05-06)
+# ---------------------------------------------------------------------------------------------
+
+
+def one_hot(actions, n_actions: int) -> np.ndarray:
+    """A deterministic policy as a table: ``pi[s, actions[s]] = 1``.
+
+    Args:
+        actions: ``(n_states,)`` integer action per state.
+        n_actions: number of actions.
+
+    Returns:
+        ``(n_states, n_actions)`` float array with one 1 per row.
+    """
+    actions = np.asarray(actions)
+    if actions.ndim != 1 or not np.issubdtype(actions.dtype, np.integer):
+        raise ValueError(f"actions must be a 1-D integer array, got {actions.dtype} "
+                         f"{actions.shape}")
+    if actions.size and (actions.min() < 0 or actions.max() >= n_actions):
+        raise ValueError(f"actions must lie in [0, {n_actions}), got "
+                         f"{actions.min()}..{actions.max()}")
+    pi = np.zeros((actions.shape[0], n_actions))
+    pi[np.arange(actions.shape[0]), actions] = 1.0
+    return pi
+
+
+def uniform_policy(mdp: TabularMDP) -> np.ndarray:
+    """The policy that picks every action with probability ``1 / n_actions``."""
+    return np.full((mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)
+
+
+def as_values(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
+    """``value`` as a float64 array of ``shape``, or a ValueError naming ``name``."""
+    array = np.asarray(value, dtype=np.float64)
+    if array.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {array.shape}")
+    return array
+
+
+def as_policy(pi, n_states: int, n_actions: int) -> np.ndarray:
+    """``pi`` as a float64 ``(n_states, n_actions)`` table of distributions, or a ValueError."""
+    pi = as_values("pi", pi, (n_states, n_actions))
+    if (pi < 0).any() or not np.allclose(pi.sum(axis=1), 1.0, atol=1e-8):
+        bad = int(np.flatnonzero((pi < 0).any(axis=1) | ~np.isclose(pi.sum(axis=1), 1.0))[0])
+        raise ValueError(f"every row pi[s] must be a distribution over actions; pi[{bad}] = "
+                         f"{np.round(pi[bad], 4).tolist()}")
+    return pi
+
+
+ACTIONS = ("LEFT", "DOWN", "RIGHT", "UP")  # FrozenLake's numbering, used by the gridworld too
+def make_gridworld(layout, slip: float = 0.2, step_reward: float = -0.04,
+                   exit_rewards=None, gamma: float = 0.99) -> TabularMDP:
+    """A gridworld MDP from a picture: one string per row, one letter per cell.
+
+    Letters: ``S`` start, ``.`` floor, ``#`` wall, and any letter of ``exit_rewards``
+    (default ``G`` +1 and ``P`` -1) a terminal cell that pays its reward on arrival. State
+    ``s = row * n_cols + col``. Each action moves one cell in its direction with probability
+    ``1 - slip`` and to each perpendicular side with ``slip / 2``; a move into a wall or off
+    the grid stays put. Every step costs ``step_reward``. Walls are kept as states, marked
+    terminal so that they hold value 0; nothing ever moves into them.
+
+    Returns:
+        A :class:`TabularMDP` with ``n_states = n_rows * n_cols`` and 4 actions (LEFT, DOWN,
+        RIGHT, UP), starting at ``S``.
+    """
+    exit_rewards = {"G": 1.0, "P": -1.0} if exit_rewards is None else dict(exit_rewards)
+    desc = np.array([list(row) for row in layout])
+    n_rows, n_cols = desc.shape
+    n_states = n_rows * n_cols
+    moves = [(0, -1), (1, 0), (0, 1), (-1, 0)]  # (d_row, d_col) of LEFT, DOWN, RIGHT, UP
+    P = np.zeros((n_states, 4, n_states))
+    R = np.zeros((n_states, 4, n_states))
+    for row in range(n_rows):
+        for col in range(n_cols):
+            s = row * n_cols + col
+            for a in range(4):
+                outcomes = ((a, 1 - slip), ((a + 1) % 4, slip / 2), ((a + 3) % 4, slip / 2))
+                for direction, prob in outcomes:
+                    r2, c2 = row + moves[direction][0], col + moves[direction][1]
+                    if not (0 <= r2 < n_rows and 0 <= c2 < n_cols) or desc[r2, c2] == "#":
+                        r2, c2 = row, col
+                    s2 = r2 * n_cols + c2
+                    P[s, a, s2] += prob
+                    R[s, a, s2] = step_reward + exit_rewards.get(desc[r2, c2], 0.0)
+    terminal = np.isin(desc, ["#", *exit_rewards]).ravel()
+    initial = (desc == "S").ravel().astype(np.float64)
+    return TabularMDP(P, R, gamma, terminal, initial / initial.sum(),
+                      f"gridworld {n_rows}x{n_cols}")
+
+
+def run_episodes(mdp: TabularMDP, pi: np.ndarray, n_episodes: int, max_steps: int,
+                 seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sample episodes of ``pi`` on the model, all at once.
+
+    Each episode starts in ``s ~ mdp.initial`` and runs until a terminal state or
+    ``max_steps`` steps (FrozenLake-v1 stops at 100).
+
+    Returns:
+        ``(returns, lengths)``, each ``(n_episodes,)``: the undiscounted total reward and the
+        number of steps of every episode.
+    """
+    episode_rng = np.random.default_rng(seed)
+    pi = as_policy(pi, mdp.n_states, mdp.n_actions)
+    cum_pi, cum_P = np.cumsum(pi, axis=1), np.cumsum(mdp.P, axis=2)
+
+    def draw(cumulative):  # inverse-CDF sampling, one draw per row; skips zero probabilities
+        u = episode_rng.random(cumulative.shape[0]) * cumulative[:, -1]
+        return (cumulative <= u[:, None]).sum(axis=1)
+
+    states = episode_rng.choice(mdp.n_states, size=n_episodes, p=mdp.initial)
+    returns, lengths = np.zeros(n_episodes), np.zeros(n_episodes, dtype=np.int64)
+    running = ~mdp.terminal[states]
+    for _ in range(max_steps):
+        idx = np.flatnonzero(running)
+        if idx.size == 0:
+            break
+        s = states[idx]
+        a = draw(cum_pi[s])
+        s_next = draw(cum_P[s, a])
+        returns[idx] += mdp.R[s, a, s_next]
+        lengths[idx] += 1
+        states[idx] = s_next
+        running[idx] = ~mdp.terminal[s_next]
+    return returns, lengths

@@ -1,12 +1,17 @@
-"""Learning curves with the x-axis in environment steps, as the course's plots all use."""
+"""The course's plots: learning curves with the x-axis in environment steps, and value maps of
+a gridworld with the greedy action in each cell."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-__all__ = ["plot_learning_curve"]
+if TYPE_CHECKING:
+    from rlcourse.mdp import TabularMDP
+
+__all__ = ["ARROWS", "plot_learning_curve", "plot_values"]
 
 
 def plot_learning_curve(
@@ -66,3 +71,54 @@ def plot_learning_curve(
     if label is not None or target is not None:
         ax.legend()
     return ax
+
+
+ARROWS = ("\u2190", "\u2193", "\u2192", "\u2191")
+TILE_COLOURS = {"H": "#2b3a55", "#": "#7f7f7f", "G": "#f5c542", "P": "#c0392b"}
+
+
+def plot_values(ax, mdp: TabularMDP, v: np.ndarray, pi: np.ndarray, desc, title: str = ""):
+    """Draw ``v`` as a heatmap on the grid ``desc`` with the action of ``pi`` as an arrow.
+
+    Args:
+        ax: a matplotlib Axes.
+        mdp: the MDP (for its terminal states).
+        v: ``(n_states,)`` state values.
+        pi: ``(n_states, n_actions)`` policy; the arrow shows its most likely action.
+        desc: ``(n_rows, n_cols)`` letters of the map (``env.unwrapped.desc`` for FrozenLake).
+        title: the title; say what to see.
+
+    Returns:
+        The image, for a colorbar.
+    """
+    from matplotlib.patches import Rectangle
+
+    desc = np.asarray(desc).astype(str)
+    n_rows, n_cols = desc.shape
+    grid = np.asarray(v, dtype=np.float64).reshape(n_rows, n_cols)
+    shown = np.ma.masked_array(grid, mask=mdp.terminal.reshape(n_rows, n_cols))
+    image = ax.imshow(shown, cmap="viridis")
+    small = n_rows * n_cols > 30
+    for row in range(n_rows):
+        for col in range(n_cols):
+            s = row * n_cols + col
+            letter = desc[row, col]
+            if mdp.terminal[s]:
+                ax.add_patch(Rectangle((col - 0.5, row - 0.5), 1, 1,
+                                       color=TILE_COLOURS.get(letter, "#444444")))
+                ax.text(col, row, letter, ha="center", va="center", fontsize=9 if small else 12,
+                        color="black" if letter == "G" else "white", fontweight="bold")
+                continue
+            light = grid[row, col] < shown.min() + 0.6 * (shown.max() - shown.min())
+            colour = "white" if light else "black"
+            ax.text(col, row - (0.0 if small else 0.18), ARROWS[int(np.argmax(pi[s]))],
+                    ha="center", va="center", fontsize=11 if small else 16, color=colour)
+            if not small:
+                ax.text(col, row + 0.28, f"{grid[row, col]:.2f}", ha="center", va="center",
+                        fontsize=8, color=colour)
+    ax.set_xticks(range(n_cols))
+    ax.set_yticks(range(n_rows))
+    ax.set_xlabel("column")
+    ax.set_ylabel("row")
+    ax.set_title(title)
+    return image

@@ -1,36 +1,17 @@
-"""Parameterized policies, for labs, lectures and benchmarks.
+"""Policies that belong to no lab.
 
-The classes are exported from lab 01's solution notebook (``rlcourse.reference.lab01_mdps``),
-their one source; this module is where later labs import them from.
+The policy classes the labs build on (:class:`Categorical`, :class:`DiagGaussian`,
+:class:`CategoricalPolicy`, :class:`GaussianPolicy`, :class:`LinearPolicy` and :func:`mlp`) are
+lab 01's: they are written in its solution notebook and exported to
+``rlcourse.reference.lab01_mdps``, which later labs, lectures and benchmarks import. This
+module depends on no generated code.
 
-* :class:`Categorical`, :class:`DiagGaussian`: the action distributions (lecture 01, S 21:56).
-* :class:`CategoricalPolicy`: ``obs -> logits -> Categorical``, for ``Discrete`` actions.
-* :class:`GaussianPolicy`: ``obs -> mean``, with a learned state-independent ``log_std``.
-* :class:`LinearPolicy`: ``a = [obs . w + b > 0]``, the deterministic policy CEM searches over.
-* :func:`mlp`: the fully connected network the policies use.
 * :class:`RandomPolicy`: uniform over any gymnasium space, seeded.
 """
 
 from __future__ import annotations
 
-from rlcourse.reference.lab01_mdps import (
-    Categorical,
-    CategoricalPolicy,
-    DiagGaussian,
-    GaussianPolicy,
-    LinearPolicy,
-    mlp,
-)
-
-__all__ = [
-    "Categorical",
-    "CategoricalPolicy",
-    "DiagGaussian",
-    "GaussianPolicy",
-    "LinearPolicy",
-    "RandomPolicy",
-    "mlp",
-]
+__all__ = ["RandomPolicy"]
 
 
 class RandomPolicy:

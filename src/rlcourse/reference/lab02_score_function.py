@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from rlcourse.policies import DiagGaussian
+from rlcourse.reference.lab01_mdps import DiagGaussian
 
 
 def gaussian_score(x: np.ndarray, mean: np.ndarray,

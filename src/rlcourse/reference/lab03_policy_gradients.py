@@ -15,7 +15,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from rlcourse.mdp import softmax_policy
-from rlcourse.policies import CategoricalPolicy, GaussianPolicy, mlp
+from rlcourse.reference.lab01_mdps import CategoricalPolicy, GaussianPolicy, mlp
 from rlcourse.sampling import Batch
 
 
