@@ -90,6 +90,7 @@ release: $(STAMP)
 
 export: $(STAMP)
 	$(BIN)/python -m rlcourse.export
+	$(BIN)/python -m rlcourse.checks.oracles
 
 OUT ?= grading
 grade: $(STAMP)

@@ -9,21 +9,16 @@ a continuous-action MuJoCo env, and VPG on InvertedPendulum-v5 with a Gaussian p
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from rlcourse.checks import register
 from rlcourse.checks.lab03 import (
     HashPolicy,
-    advantage_mistakes,
     boundary_batch,
     check_pg_loss,
-    deltas_definition,
     episode_ranges,
-    gae_definition,
-    kstep_definition,
-    returns_per_step,
-    rtg_definition,
-    rtg_mistakes,
     run_advantage,
     run_baseline,
     run_collect_batch,
@@ -34,7 +29,290 @@ from rlcourse.checks.lab03 import (
     unbiased_with_baseline,
     value_batch,
 )
-from rlcourse.mdp import TabularMDP, sample_episodes
+from rlcourse.checks.oracles import oracle_def
+from rlcourse.checks.toolkit import close
+from rlcourse.mdp import TabularMDP, sample_episodes, softmax_policy
+from rlcourse.sampling import Batch
+
+# ---------------------------------------------------------------------------------------------
+# Oracles: the definitions, literally, and what known mistakes give. The visible checks ask for
+# them by name (rlcourse.checks.oracles); students' notebooks get their recorded answers.
+# ---------------------------------------------------------------------------------------------
+
+
+def score_mistakes(logits, states, actions) -> list[tuple[np.ndarray, str]]:
+    """What known mistakes give for the trajectory score, each with the message naming it."""
+    pi = softmax_policy(logits)
+    n_actions = logits.shape[1]
+    per_step = np.eye(n_actions)[actions] - pi[states]
+    right = np.zeros_like(logits)
+    np.add.at(right, states, per_step)
+    buffered = np.zeros_like(logits)
+    buffered[states] += per_step          # numpy keeps one write per repeated index
+    onehot = np.zeros_like(logits)
+    np.add.at(onehot, states, np.eye(n_actions)[actions])
+    return [
+        (-right, "It has the wrong sign: d log pi(a|s) / d theta[s] = onehot(a) - pi(.|s)"),
+        (buffered, "A state visited several times must add the score of every visit: "
+                   "`score[states] += per_step` keeps only one of them (numpy buffers repeated "
+                   "indices); use np.add.at(score, states, per_step)"),
+        (onehot, "It is missing the log-sum-exp term: d log pi(a|s) / d theta[s, b] = "
+                 "1[a = b] - pi(b|s), so subtract softmax(theta[s])"),
+        (right / len(states), "It is the mean over steps; log p(tau) is a sum over the steps"),
+    ]
+
+
+def per_episode_estimates(logits: np.ndarray, batch: Batch, weights: np.ndarray) -> np.ndarray:
+    """``(N, n_states * n_actions)``: ``sum_t w_t grad log pi(a_t|s_t)`` per episode."""
+    pi = softmax_policy(logits)
+    n_states, n_actions = logits.shape
+    per_step = np.zeros((len(batch), n_states, n_actions))
+    per_step[np.arange(len(batch)), batch.obs] = \
+        (np.eye(n_actions)[batch.actions] - pi[batch.obs]) * weights[:, None]
+    starts = np.flatnonzero(np.r_[True, batch.ends[:-1]])
+    return np.add.reduceat(per_step.reshape(len(batch), -1), starts, axis=0)
+
+
+def returns_per_step(batch: Batch) -> np.ndarray:
+    """``R(tau)`` of each step's episode, from the definition."""
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        out[first:last + 1] = batch.rewards[first:last + 1].sum()
+    return out
+
+
+def rtg_definition(batch: Batch, gamma: float) -> np.ndarray:
+    """``sum_{t'=t}^{end} gamma^(t'-t) r_t'``, literally."""
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            out[t] = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, last + 1))
+    return out
+
+
+def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
+    """What known mistakes give for the reward-to-go, each with the message naming it."""
+    rewards = np.asarray(batch.rewards)
+    T = len(rewards)
+    no_reset = np.array([sum(gamma ** (u - t) * rewards[u] for u in range(t, T)) for t in range(T)])
+    term_only = rtg_definition(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True]),
+                               gamma)
+    forward = np.zeros(T)
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            forward[t] = sum(gamma ** (t - u) * rewards[u] for u in range(first, t + 1))
+    return [
+        (no_reset, "It runs past the end of each episode into the next one: restart the sum at "
+                   "every step where terminated or truncated is True"),
+        (term_only, "Only `terminated` restarts the sum: a truncated step ends its episode too, "
+                    "and the next step starts a new one"),
+        (forward, "It is reversed: it sums the rewards from the episode's start up to t; the "
+                  "reward-to-go sums from t to the episode's end (run the loop backwards)"),
+        (gamma * rtg_definition(batch, gamma), "gamma is applied one step off: the reward of "
+                                               "step t itself is not discounted, gamma^0 = 1"),
+        (returns_per_step(batch), "That is R(tau), the whole episode's return: the reward-to-go "
+                                  "leaves out the rewards before t"),
+    ]
+
+
+def group_means(keys: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Entry t: the mean of ``values`` over the steps whose key equals ``keys[t]``."""
+    out = np.zeros(len(values))
+    for key in np.unique(keys, axis=0):
+        mask = np.all(keys.reshape(len(keys), -1) == np.reshape(key, -1), axis=1)
+        out[mask] = values[mask].mean()
+    return out
+
+
+def rtg_definition_fast(batch: Batch, gamma: float) -> np.ndarray:
+    """The reward-to-go by a backward pass, for large batches (checked against the definition)."""
+    out = np.zeros(len(batch))
+    running = 0.0
+    ends = batch.ends
+    for t in range(len(batch) - 1, -1, -1):
+        running = batch.rewards[t] + (0.0 if ends[t] else gamma * running)
+        out[t] = running
+    return out
+
+
+def deltas_definition(batch, values, next_values, gamma) -> np.ndarray:
+    """The TD residuals written as their definition, one step at a time."""
+    return np.array([batch.rewards[t] + (0.0 if batch.terminated[t] else gamma * next_values[t])
+                     - values[t] for t in range(len(batch))])
+
+
+def gae_definition(batch, values, next_values, gamma, lam, *, decay: float | None = None,
+                   restart: bool = True) -> np.ndarray:
+    """``sum_{l=0}^{end-t} (gamma lam)^l delta_{t+l}``, literally.
+
+    ``decay`` replaces ``gamma * lam``, and ``restart=False`` lets the sums run across episode
+    ends: the answers of two known mistakes.
+    """
+    deltas = deltas_definition(batch, values, next_values, gamma)
+    weight = gamma * lam if decay is None else decay
+    ranges = episode_ranges(batch.ends) if restart else [(0, len(batch) - 1)]
+    out = np.zeros(len(batch))
+    for first, last in ranges:
+        for t in range(first, last + 1):
+            out[t] = sum(weight ** (u - t) * deltas[u] for u in range(t, last + 1))
+    return out
+
+
+def kstep_definition(batch, values, next_values, gamma, k) -> np.ndarray:
+    """The k-step advantages written as their definition, episode by episode."""
+    out = np.zeros(len(batch))
+    for first, last in episode_ranges(batch.ends):
+        for t in range(first, last + 1):
+            u_end = min(t + k - 1, last)
+            partial = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, u_end + 1))
+            if not batch.terminated[u_end]:
+                partial += gamma ** (u_end - t + 1) * next_values[u_end]
+            out[t] = partial - values[t]
+    return out
+
+
+def _variant(batch: Batch, **changes) -> Batch:
+    return Batch(**{**batch.portable_args(), **changes})
+
+
+def advantage_mistakes(batch, values, next_values, gamma, solver) -> list[tuple[np.ndarray, str]]:
+    """Answers of the usual boundary mistakes, computed by ``solver(batch, ...)``."""
+    T = len(batch)
+    never_terminal = _variant(batch, terminated=np.zeros(T, bool), truncated=batch.ends)
+    all_terminal = _variant(batch, terminated=batch.ends, truncated=np.zeros(T, bool))
+    one_episode = _variant(batch, terminated=np.r_[np.zeros(T - 1, bool), batch.terminated[-1]],
+                           truncated=np.r_[np.zeros(T - 1, bool), batch.truncated[-1]])
+    term_steps = [int(t) for t in np.flatnonzero(batch.terminated)]
+    trunc_steps = [int(t) for t in np.flatnonzero(batch.truncated)]
+    return [
+        (solver(never_terminal, values, next_values, gamma),
+         f"It bootstraps through terminal states (terminated at steps {term_steps}): a terminal "
+         "state is worth 0, so drop gamma V(s_t+1) there"),
+        (solver(all_terminal, values, next_values, gamma),
+         f"It treats truncation as termination (truncated at steps {trunc_steps}): a time limit "
+         "or the end of the batch is not a terminal state, so bootstrap with gamma V(s_t+1) there"),
+        (solver(one_episode, values, next_values, gamma),
+         "It runs across episode boundaries: the next step after terminated or truncated belongs "
+         "to another episode, so restart the backward pass there"),
+    ]
+
+
+@oracle_def("lab03.score_mistakes")
+def score_mistakes_oracle(logits, states, actions):
+    return score_mistakes(logits, states, actions)
+
+
+@oracle_def("lab03.pg_estimate")
+def pg_estimate_oracle(logits, batch, weights):
+    """``(want, total)``: the estimate and its sum over episodes (not averaged)."""
+    per_episode = per_episode_estimates(logits, batch, weights)
+    return (per_episode.mean(axis=0).reshape(logits.shape),
+            per_episode.sum(axis=0).reshape(logits.shape))
+
+
+@oracle_def("lab03.reinforce_weights_and_se")
+def reinforce_oracle(logits, batch):
+    """``R(tau)`` per step, and the standard errors of the REINFORCE estimate with them."""
+    weights = returns_per_step(batch)
+    se = per_episode_estimates(logits, batch, weights).std(axis=0).reshape(logits.shape) \
+        / math.sqrt(batch.n_episodes)
+    return weights, se
+
+
+@oracle_def("lab03.pg_terms")
+def pg_terms_oracle(logits, batch, weights):
+    return per_episode_estimates(logits, batch, weights)
+
+
+@oracle_def("lab03.reward_to_go")
+def reward_to_go_oracle(batch, gamma):
+    want = rtg_definition(batch, gamma)
+    if len(batch) == 6 and np.all(np.asarray(batch.rewards) == 1.0) and batch.ends[-1] \
+            and batch.ends.sum() == 1:
+        # Closed form for constant rewards: (1 - gamma^(L - t)) / (1 - gamma).
+        assert np.allclose(want, (1 - gamma ** (6 - np.arange(6))) / (1 - gamma))
+    return want, rtg_mistakes(batch, gamma)
+
+
+@oracle_def("lab03.reward_to_go_fast")
+def reward_to_go_fast_oracle(batch, gamma):
+    return rtg_definition_fast(batch, gamma)
+
+
+@oracle_def("lab03.total_return")
+def total_return_oracle(batch):
+    T = len(batch)
+    mistakes = [
+        (rtg_definition(batch, 1.0), "That is the reward-to-go: total_return gives every "
+                                     "step of an episode the same R(tau), its whole return"),
+        (np.full(T, np.sum(batch.rewards)), "It sums the whole batch: R(tau) is the sum over "
+                                            "the step's own episode only"),
+        (returns_per_step(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True])),
+         "Only `terminated` ends an episode in your code: a truncated step ends one too"),
+    ]
+    return returns_per_step(batch), mistakes
+
+
+@oracle_def("lab03.group_means")
+def group_means_oracle(key, pair, returns):
+    return group_means(key, returns), group_means(pair, returns)
+
+
+@oracle_def("lab03.td_residuals")
+def td_residuals_oracle(batch, values, next_values, gamma):
+    def solver(b, v, nv, g):
+        return deltas_definition(b, v, nv, g)
+
+    mistakes = advantage_mistakes(batch, values, next_values, gamma, solver)[:1] + [
+        (deltas_definition(batch, values, next_values, 1.0),
+         "gamma is missing: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
+        (np.asarray(batch.rewards) + gamma * values - next_values,
+         "values and next_values are swapped: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
+    ]
+    return deltas_definition(batch, values, next_values, gamma), mistakes
+
+
+@oracle_def("lab03.gae")
+def gae_oracle(batch, values, next_values, gamma, lam):
+    want = gae_definition(batch, values, next_values, gamma, lam)
+
+    def solver(b, v, nv, g, lam=lam):
+        return gae_definition(b, v, nv, g, lam)
+
+    mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
+        (gae_definition(batch, values, next_values, gamma, lam, restart=False),
+         "It runs across episode boundaries: the next step after terminated or truncated "
+         "belongs to another episode, so restart the backward pass there"),
+        (gae_definition(batch, values, next_values, gamma, lam, decay=lam),
+         "Each step decays by lambda instead of gamma * lambda: A_t = delta_t + gamma lam "
+         "A_t+1"),
+    ]
+    # The two ends of lambda, as properties of the oracle itself.
+    if lam == 0.0:
+        assert close(want, deltas_definition(batch, values, next_values, gamma))
+    if lam == 1.0 and not batch.truncated.any():
+        assert close(want, rtg_definition(batch, gamma) - values)
+    return want, mistakes
+
+
+@oracle_def("lab03.kstep_advantages")
+def kstep_oracle(batch, values, next_values, gamma, k):
+    want = kstep_definition(batch, values, next_values, gamma, k)
+
+    def solver(b, v, nv, g, k=k):
+        return kstep_definition(b, v, nv, g, k)
+
+    mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
+        (kstep_definition(batch, values, next_values, gamma, k - 1) if k > 1 else want + 1e9,
+         f"It sums k - 1 = {k - 1} rewards before bootstrapping; sum k = {k}"),
+        (kstep_definition(batch, values, next_values, gamma, k + 1),
+         f"It sums k + 1 = {k + 1} rewards before bootstrapping; sum k = {k}"),
+    ]
+    if k == 1:
+        assert close(want, deltas_definition(batch, values, next_values, gamma))
+    if k >= len(batch):
+        assert close(want, gae_definition(batch, values, next_values, gamma, 1.0))
+    return want, mistakes
 
 
 @register("lab03.trajectory_score", hidden=True)

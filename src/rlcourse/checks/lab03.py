@@ -24,6 +24,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, as_array, close, diagnose, first_mismatch, is_torch
 from rlcourse.mdp import (
     TabularMDP,
@@ -115,26 +116,6 @@ def fd_trajectory_score(mdp, logits, states, actions, next_states, eps=1e-6) -> 
     return grad
 
 
-def score_mistakes(logits, states, actions) -> list[tuple[np.ndarray, str]]:
-    """What known mistakes give for the trajectory score, each with the message naming it."""
-    pi = softmax_policy(logits)
-    n_actions = logits.shape[1]
-    per_step = np.eye(n_actions)[actions] - pi[states]
-    right = np.zeros_like(logits)
-    np.add.at(right, states, per_step)
-    buffered = np.zeros_like(logits)
-    buffered[states] += per_step          # numpy keeps one write per repeated index
-    onehot = np.zeros_like(logits)
-    np.add.at(onehot, states, np.eye(n_actions)[actions])
-    return [
-        (-right, "It has the wrong sign: d log pi(a|s) / d theta[s] = onehot(a) - pi(.|s)"),
-        (buffered, "A state visited several times must add the score of every visit: "
-                   "`score[states] += per_step` keeps only one of them (numpy buffers repeated "
-                   "indices); use np.add.at(score, states, per_step)"),
-        (onehot, "It is missing the log-sum-exp term: d log pi(a|s) / d theta[s, b] = "
-                 "1[a = b] - pi(b|s), so subtract softmax(theta[s])"),
-        (right / len(states), "It is the mean over steps; log p(tau) is a sum over the steps"),
-    ]
 
 
 def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np.ndarray,
@@ -146,9 +127,11 @@ def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np
     got = as_array(call(trajectory_score, logits.copy(), states, actions, describe=describe),
                  describe, logits.shape)
     want = fd_trajectory_score(mdp, logits, states, actions, next_states)
+    # Asked for before the verdict, so the answers recorded from the reference cover it.
+    mistakes = oracle("lab03.score_mistakes", logits, states, actions)
     if close(got, want, atol=1e-6, rtol=1e-5):
         return
-    hint = diagnose(got, score_mistakes(logits, states, actions), atol=1e-6, rtol=1e-5)
+    hint = diagnose(got, mistakes, atol=1e-6, rtol=1e-5)
     fail(f"{describe} differs from finite differences of the whole log p(tau) = log mu(s_0) + "
          f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), "
          f"{first_mismatch(got, want, 1e-6, 1e-5)}. "
@@ -176,23 +159,8 @@ def check_trajectory_score(trajectory_score: Callable, *, seed: int = 0) -> int:
     return 2 + len(episode_ranges(batch.ends))
 
 
-def per_episode_estimates(logits: np.ndarray, batch: Batch, weights: np.ndarray) -> np.ndarray:
-    """``(N, n_states * n_actions)``: ``sum_t w_t grad log pi(a_t|s_t)`` per episode."""
-    pi = softmax_policy(logits)
-    n_states, n_actions = logits.shape
-    per_step = np.zeros((len(batch), n_states, n_actions))
-    per_step[np.arange(len(batch)), batch.obs] = \
-        (np.eye(n_actions)[batch.actions] - pi[batch.obs]) * weights[:, None]
-    starts = np.flatnonzero(np.r_[True, batch.ends[:-1]])
-    return np.add.reduceat(per_step.reshape(len(batch), -1), starts, axis=0)
 
 
-def returns_per_step(batch: Batch) -> np.ndarray:
-    """``R(tau)`` of each step's episode, from the definition."""
-    out = np.zeros(len(batch))
-    for first, last in episode_ranges(batch.ends):
-        out[first:last + 1] = batch.rewards[first:last + 1].sum()
-    return out
 
 
 def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.ndarray,
@@ -202,11 +170,9 @@ def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.n
                 f"episodes and {len(batch)} steps, weights {what})")
     got = as_array(call(tabular_pg_estimate, logits.copy(), batch, weights.copy(),
                       describe=describe), describe, logits.shape)
-    per_episode = per_episode_estimates(logits, batch, weights)
-    want = per_episode.mean(axis=0).reshape(logits.shape)
+    want, total = oracle("lab03.pg_estimate", logits, batch, weights)
     if close(got, want, atol=1e-8, rtol=1e-6):
         return got
-    total = per_episode.sum(axis=0).reshape(logits.shape)
     hint = diagnose(got, [
         (total / len(batch), f"It is divided by the number of steps T = {len(batch)}: the "
                              "estimate sums over the steps of each episode and averages over "
@@ -232,11 +198,9 @@ def check_tabular_pg_estimate(tabular_pg_estimate: Callable, *, seed: int = 0) -
     # REINFORCE is unbiased: within Z_TOL standard errors of the exact policy gradient.
     n_episodes = 4000
     batch = sample_episodes(mdp, logits, n_episodes, rng)
-    weights = returns_per_step(batch)
+    weights, se = oracle("lab03.reinforce_weights_and_se", logits, batch)
     got = run_pg_estimate(tabular_pg_estimate, mdp, logits, batch, weights, "R(tau)")
     _, exact = exact_policy_gradient(mdp, logits)
-    se = per_episode_estimates(logits, batch, weights).std(axis=0).reshape(logits.shape) \
-        / math.sqrt(n_episodes)
     if (np.abs(got - exact) > Z_TOL * se + 1e-9).any():
         index = tuple(np.argwhere(np.abs(got - exact) > Z_TOL * se + 1e-9)[0])
         fail(f"with weights R(tau), tabular_pg_estimate on {n_episodes} episodes of the tiny MDP "
@@ -250,38 +214,8 @@ def check_tabular_pg_estimate(tabular_pg_estimate: Callable, *, seed: int = 0) -
 # ---------------------------------------------------------------------------------------------
 
 
-def rtg_definition(batch: Batch, gamma: float) -> np.ndarray:
-    """``sum_{t'=t}^{end} gamma^(t'-t) r_t'``, literally."""
-    out = np.zeros(len(batch))
-    for first, last in episode_ranges(batch.ends):
-        for t in range(first, last + 1):
-            out[t] = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, last + 1))
-    return out
 
 
-def rtg_mistakes(batch: Batch, gamma: float) -> list[tuple[np.ndarray, str]]:
-    """What known mistakes give for the reward-to-go, each with the message naming it."""
-    rewards = np.asarray(batch.rewards)
-    T = len(rewards)
-    no_reset = np.array([sum(gamma ** (u - t) * rewards[u] for u in range(t, T)) for t in range(T)])
-    term_only = rtg_definition(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True]),
-                               gamma)
-    forward = np.zeros(T)
-    for first, last in episode_ranges(batch.ends):
-        for t in range(first, last + 1):
-            forward[t] = sum(gamma ** (t - u) * rewards[u] for u in range(first, t + 1))
-    return [
-        (no_reset, "It runs past the end of each episode into the next one: restart the sum at "
-                   "every step where terminated or truncated is True"),
-        (term_only, "Only `terminated` restarts the sum: a truncated step ends its episode too, "
-                    "and the next step starts a new one"),
-        (forward, "It is reversed: it sums the rewards from the episode's start up to t; the "
-                  "reward-to-go sums from t to the episode's end (run the loop backwards)"),
-        (gamma * rtg_definition(batch, gamma), "gamma is applied one step off: the reward of "
-                                               "step t itself is not discounted, gamma^0 = 1"),
-        (returns_per_step(batch), "That is R(tau), the whole episode's return: the reward-to-go "
-                                  "leaves out the rewards before t"),
-    ]
 
 
 def run_returns(fn: Callable, name: str, batch: Batch, gamma: float | None, what: str,
@@ -320,12 +254,8 @@ def check_reward_to_go(reward_to_go: Callable, *, seed: int = 0) -> int:
     constant.rewards = np.ones(6)
     cases.append((constant, 0.5, "constant rewards 1, six steps"))
     for batch, gamma, what in cases:
-        want = rtg_definition(batch, gamma)
-        run_returns(reward_to_go, "reward_to_go", batch, gamma, what, want,
-                    rtg_mistakes(batch, gamma))
-    # Closed form for constant rewards: (1 - gamma^(L - t)) / (1 - gamma).
-    want = (1 - 0.5 ** (6 - np.arange(6))) / (1 - 0.5)
-    assert np.allclose(rtg_definition(constant, 0.5), want)
+        want, mistakes = oracle("lab03.reward_to_go", batch, gamma)
+        run_returns(reward_to_go, "reward_to_go", batch, gamma, what, want, mistakes)
     return len(cases)
 
 
@@ -339,16 +269,7 @@ def check_total_return(total_return: Callable, *, seed: int = 0) -> int:
         (boundary_batch(rng, (5, 2, 3), "Ttt"), "three episodes"),
     ]
     for batch, what in cases:
-        T = len(batch)
-        want = returns_per_step(batch)
-        mistakes = [
-            (rtg_definition(batch, 1.0), "That is the reward-to-go: total_return gives every "
-                                         "step of an episode the same R(tau), its whole return"),
-            (np.full(T, np.sum(batch.rewards)), "It sums the whole batch: R(tau) is the sum over "
-                                                "the step's own episode only"),
-            (returns_per_step(_variant(batch, truncated=np.r_[np.zeros(T - 1, bool), True])),
-             "Only `terminated` ends an episode in your code: a truncated step ends one too"),
-        ]
+        want, mistakes = oracle("lab03.total_return", batch)
         run_returns(total_return, "total_return", batch, None, what, want, mistakes)
     return len(cases)
 
@@ -415,13 +336,6 @@ def check_pg_loss(pg_loss: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-def group_means(keys: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Entry t: the mean of ``values`` over the steps whose key equals ``keys[t]``."""
-    out = np.zeros(len(values))
-    for key in np.unique(keys, axis=0):
-        mask = np.all(keys.reshape(len(keys), -1) == np.reshape(key, -1), axis=1)
-        out[mask] = values[mask].mean()
-    return out
 
 
 def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, extra: tuple,
@@ -442,14 +356,14 @@ def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, ext
             fail(f"{describe} gives {got[j]:.4g} at step {j} and {got[i]:.4g} at step {i}, which "
                  f"share {key_name} = {k}; b must take one value per {key_name}.{action_note}. "
                  f"Average the returns of every step with that {key_name}")
-    want = group_means(key, returns)
+    pair = key * 10 + np.asarray(batch.actions)
+    want, pair_means = oracle("lab03.group_means", key, pair, returns)
     if not close(got, want):
-        pair = key * 10 + np.asarray(batch.actions)
         hint = diagnose(got, [
             (np.full(len(batch), returns.mean()), f"It is one constant, the mean of all returns: "
                                                   f"average per {key_name}"),
-            (group_means(pair, returns), f"It averages per ({key_name}, action) pair: the "
-                                         "baseline must not depend on the action"),
+            (pair_means, f"It averages per ({key_name}, action) pair: the "
+                         "baseline must not depend on the action"),
         ])
         fail(f"{describe}: entry t should be the mean of returns over the steps with the same "
              f"{key_name}, {first_mismatch(got, want)}. {hint or ''}")
@@ -463,11 +377,15 @@ def unbiased_with_baseline(fn: Callable, name: str, extra: tuple, seed: int) -> 
     logits = rng.normal(scale=0.5, size=(mdp.n_states, mdp.n_actions))
     n_episodes = 4000
     batch = sample_episodes(mdp, logits, n_episodes, rng)
-    rtg = rtg_definition_fast(batch, 1.0)
+    # Weighted by the student's baseline, the estimate can't be recorded in advance: without
+    # the hidden checks the unbiasedness test is left to the grader.
+    rtg = oracle("lab03.reward_to_go_fast", batch, 1.0, live_only=True)
+    if rtg is None:
+        return
     shown = "".join(", " + str(e) for e in extra)
     describe = f"{name}(batch of {n_episodes} tiny-MDP episodes, reward-to-go{shown})"
     b = as_array(call(fn, batch, rtg.copy(), *extra, describe=describe), describe, (len(batch),))
-    terms = per_episode_estimates(logits, batch, rtg - b)
+    terms = oracle("lab03.pg_terms", logits, batch, rtg - b, live_only=True)
     got = terms.mean(axis=0).reshape(logits.shape)
     se = terms.std(axis=0).reshape(logits.shape) / math.sqrt(n_episodes)
     _, exact = exact_policy_gradient(mdp, logits)
@@ -480,15 +398,6 @@ def unbiased_with_baseline(fn: Callable, name: str, extra: tuple, seed: int) -> 
              "the baseline biases the gradient. It must not depend on the action")
 
 
-def rtg_definition_fast(batch: Batch, gamma: float) -> np.ndarray:
-    """The reward-to-go by a backward pass, for large batches (checked against the definition)."""
-    out = np.zeros(len(batch))
-    running = 0.0
-    ends = batch.ends
-    for t in range(len(batch) - 1, -1, -1):
-        running = batch.rewards[t] + (0.0 if ends[t] else gamma * running)
-        out[t] = running
-    return out
 
 
 @register("lab03.time_baseline")
@@ -536,66 +445,14 @@ def value_batch(rng: np.random.Generator, lengths=(3, 4, 1, 3), kinds="tTtc") ->
     return batch, values, next_values
 
 
-def deltas_definition(batch, values, next_values, gamma) -> np.ndarray:
-    """The TD residuals written as their definition, one step at a time."""
-    return np.array([batch.rewards[t] + (0.0 if batch.terminated[t] else gamma * next_values[t])
-                     - values[t] for t in range(len(batch))])
 
 
-def gae_definition(batch, values, next_values, gamma, lam, *, decay: float | None = None,
-                   restart: bool = True) -> np.ndarray:
-    """``sum_{l=0}^{end-t} (gamma lam)^l delta_{t+l}``, literally.
-
-    ``decay`` replaces ``gamma * lam``, and ``restart=False`` lets the sums run across episode
-    ends: the answers of two known mistakes.
-    """
-    deltas = deltas_definition(batch, values, next_values, gamma)
-    weight = gamma * lam if decay is None else decay
-    ranges = episode_ranges(batch.ends) if restart else [(0, len(batch) - 1)]
-    out = np.zeros(len(batch))
-    for first, last in ranges:
-        for t in range(first, last + 1):
-            out[t] = sum(weight ** (u - t) * deltas[u] for u in range(t, last + 1))
-    return out
 
 
-def kstep_definition(batch, values, next_values, gamma, k) -> np.ndarray:
-    """The k-step advantages written as their definition, episode by episode."""
-    out = np.zeros(len(batch))
-    for first, last in episode_ranges(batch.ends):
-        for t in range(first, last + 1):
-            u_end = min(t + k - 1, last)
-            partial = sum(gamma ** (u - t) * batch.rewards[u] for u in range(t, u_end + 1))
-            if not batch.terminated[u_end]:
-                partial += gamma ** (u_end - t + 1) * next_values[u_end]
-            out[t] = partial - values[t]
-    return out
 
 
-def _variant(batch: Batch, **changes) -> Batch:
-    return Batch(**{**batch.portable_args(), **changes})
 
 
-def advantage_mistakes(batch, values, next_values, gamma, solver) -> list[tuple[np.ndarray, str]]:
-    """Answers of the usual boundary mistakes, computed by ``solver(batch, ...)``."""
-    T = len(batch)
-    never_terminal = _variant(batch, terminated=np.zeros(T, bool), truncated=batch.ends)
-    all_terminal = _variant(batch, terminated=batch.ends, truncated=np.zeros(T, bool))
-    one_episode = _variant(batch, terminated=np.r_[np.zeros(T - 1, bool), batch.terminated[-1]],
-                           truncated=np.r_[np.zeros(T - 1, bool), batch.truncated[-1]])
-    term_steps = [int(t) for t in np.flatnonzero(batch.terminated)]
-    trunc_steps = [int(t) for t in np.flatnonzero(batch.truncated)]
-    return [
-        (solver(never_terminal, values, next_values, gamma),
-         f"It bootstraps through terminal states (terminated at steps {term_steps}): a terminal "
-         "state is worth 0, so drop gamma V(s_t+1) there"),
-        (solver(all_terminal, values, next_values, gamma),
-         f"It treats truncation as termination (truncated at steps {trunc_steps}): a time limit "
-         "or the end of the batch is not a terminal state, so bootstrap with gamma V(s_t+1) there"),
-        (solver(one_episode, values, next_values, gamma),
-         "It runs across episode boundaries: the next step after terminated or truncated belongs "
-         "to another episode, so restart the backward pass there"),
-    ]
 
 
 def run_advantage(fn: Callable, name: str, batch: Batch, values, next_values, extra: tuple,
@@ -620,17 +477,7 @@ def check_td_residuals(td_residuals: Callable, *, seed: int = 0) -> int:
     for gamma, lengths, kinds in ((0.9, (3, 4, 1, 3), "tTtc"), (0.0, (2, 2), "tc"),
                                   (1.0, (1, 5), "Tt")):
         batch, values, next_values = value_batch(rng, lengths, kinds)
-        want = deltas_definition(batch, values, next_values, gamma)
-
-        def solver(b, v, nv, g):
-            return deltas_definition(b, v, nv, g)
-
-        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver)[:1] + [
-            (deltas_definition(batch, values, next_values, 1.0),
-             "gamma is missing: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
-            (np.asarray(batch.rewards) + gamma * values - next_values,
-             "values and next_values are swapped: delta_t = r_t + gamma V(s_t+1) - V(s_t)"),
-        ]
+        want, mistakes = oracle("lab03.td_residuals", batch, values, next_values, gamma)
         run_advantage(td_residuals, "td_residuals", batch, values, next_values, (gamma,),
                       f"gamma={gamma}", want, mistakes)
         cases += 1
@@ -648,28 +495,11 @@ def check_gae(gae: Callable, *, seed: int = 0) -> int:
                                        (0.95, 1.0, (4, 1, 3), "ttt"),
                                        (0.8, 0.5, (1,), "c")):
         batch, values, next_values = value_batch(rng, lengths, kinds)
-        want = gae_definition(batch, values, next_values, gamma, lam)
-
-        def solver(b, v, nv, g, lam=lam):
-            return gae_definition(b, v, nv, g, lam)
-
-        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
-            (gae_definition(batch, values, next_values, gamma, lam, restart=False),
-             "It runs across episode boundaries: the next step after terminated or truncated "
-             "belongs to another episode, so restart the backward pass there"),
-            (gae_definition(batch, values, next_values, gamma, lam, decay=lam),
-             "Each step decays by lambda instead of gamma * lambda: A_t = delta_t + gamma lam "
-             "A_t+1"),
-        ]
+        want, mistakes = oracle("lab03.gae", batch, values, next_values, gamma, lam)
         shown = f"gamma={gamma}, lam={lam}"
         run_advantage(gae, "gae", batch, values, next_values, (gamma, lam), shown, want,
                       mistakes)
         cases += 1
-        # The two ends of lambda, as properties.
-        if lam == 0.0:
-            assert close(want, deltas_definition(batch, values, next_values, gamma))
-        if lam == 1.0 and not batch.truncated.any():
-            assert close(want, rtg_definition(batch, gamma) - values)
     return cases
 
 
@@ -681,25 +511,11 @@ def check_kstep_advantages(kstep_advantages: Callable, *, seed: int = 0) -> int:
     for gamma, k, lengths, kinds in ((0.9, 2, (3, 4, 1, 3), "tTtc"), (0.99, 5, (7, 3, 6), "tTc"),
                                      (0.9, 1, (3, 2), "Tt"), (0.8, 20, (4, 3), "tc")):
         batch, values, next_values = value_batch(rng, lengths, kinds)
-        want = kstep_definition(batch, values, next_values, gamma, k)
-
-        def solver(b, v, nv, g, k=k):
-            return kstep_definition(b, v, nv, g, k)
-
-        mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
-            (kstep_definition(batch, values, next_values, gamma, k - 1) if k > 1 else want + 1e9,
-             f"It sums k - 1 = {k - 1} rewards before bootstrapping; sum k = {k}"),
-            (kstep_definition(batch, values, next_values, gamma, k + 1),
-             f"It sums k + 1 = {k + 1} rewards before bootstrapping; sum k = {k}"),
-        ]
+        want, mistakes = oracle("lab03.kstep_advantages", batch, values, next_values, gamma, k)
         shown = f"gamma={gamma}, k={k}"
         run_advantage(kstep_advantages, "kstep_advantages", batch, values, next_values,
                       (gamma, k), shown, want, mistakes)
         cases += 1
-        if k == 1:
-            assert close(want, deltas_definition(batch, values, next_values, gamma))
-        if k >= len(batch):
-            assert close(want, gae_definition(batch, values, next_values, gamma, 1.0))
     return cases
 
 
