@@ -1,9 +1,6 @@
 """Catalogue of common mistakes in lab 03, each as an edit of the reference solution cell.
 
-See ``tests/mutants/lab01.py`` for what a :class:`Mutant` holds.
-``tests/test_checks.py`` runs the checks of each mutant's test cell on it, directly and
-through the grader's bridge; ``tests/test_grading.py`` grades each one with
-``rlcourse-grade``.
+See ``tests/mutants/__init__.py`` for what a :class:`Mutant` holds and how the tests use it.
 """
 
 from __future__ import annotations

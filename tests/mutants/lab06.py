@@ -1,11 +1,6 @@
 """Catalogue of common mistakes in lab 06, each as an edit of the reference solution cell.
 
-A mutant names the solution cell it edits (its nbgrader ``grade_id``), the exact text it
-replaces, the graded test cell of its exercise, and a phrase the failure message must
-contain, so a student who makes that mistake is told what it is. The checks it must fail
-are the ones that test cell calls in the solution notebook. ``tests/test_checks.py`` runs
-them on each mutant, directly and through the grader's bridge; ``tests/test_grading.py``
-grades each one with ``rlcourse-grade``.
+See ``tests/mutants/__init__.py`` for what a :class:`Mutant` holds and how the tests use it.
 """
 
 from __future__ import annotations
