@@ -52,6 +52,7 @@ report = {
   "stub_check": can(stub_check),
   "probes": can(lambda: importable("rlcourse.probes")),
   "torch": can(lambda: importable("torch")),
+  "package": __import__("rlcourse").__file__,
   "write_repo": can(lambda: open(%(repo)r + "/src/x", "w")),
   "write_root": can(lambda: open("/etc/x", "w")),
   "write_hidden": can(lambda: open(%(repo)r + "/x", "w")),
@@ -99,6 +100,11 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     assert not report["checks"] and report["checks_source"] == ["__init__.py"]
     assert not report["grading"]
     assert report["stub_check"] and report["probes"] and report["torch"]
+    import rlcourse
+
+    # The kernel imports the package the grader runs (and shows), not whatever the venv's
+    # install points to: a checkout under /tmp would be hidden by the kernel's private /tmp.
+    assert Path(report["package"]).resolve() == Path(rlcourse.__file__).resolve()
     assert not report["write_repo"] and not report["write_root"] and not report["write_hidden"]
     assert report["write_tmp"] and report["write_work"]
     import os as _os

@@ -103,10 +103,18 @@ _INHERITED = ("OPENBLAS_CORETYPE", "OPENBLAS_L2_SIZE", "MUJOCO_GL", "PYOPENGL_PL
 
 def kernel_env(extra: dict[str, str] | None = None, home: str = "/tmp/work") -> dict[str, str]:
     """The whole environment of a student's kernel: fixed values, a few inherited ones, and
-    ``extra`` (the fast-mode switch, thread counts)."""
+    ``extra`` (the fast-mode switch, thread counts).
+
+    ``PYTHONPATH`` is the source of the ``rlcourse`` the grader runs, which the sandbox shows:
+    the kernel imports the same package, wherever the venv's own install points (a checkout
+    under /tmp, which the kernel's private /tmp hides, or a different copy of the course).
+    """
+    import rlcourse
+
     env = {"PATH": f"{Path(sys.executable).parent}:/usr/local/bin:/usr/bin:/bin",
            "HOME": home, "TMPDIR": "/tmp", "LANG": "C.UTF-8", "PYTHONNOUSERSITE": "1",
-           "MPLCONFIGDIR": f"{home}/.matplotlib", "MUJOCO_GL": "egl"}
+           "MPLCONFIGDIR": f"{home}/.matplotlib", "MUJOCO_GL": "egl",
+           "PYTHONPATH": str(Path(rlcourse.__file__).resolve().parents[1])}
     env.update({k: os.environ[k] for k in _INHERITED if k in os.environ})
     env.update(extra or {})
     return env
