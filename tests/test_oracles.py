@@ -102,15 +102,12 @@ def test_without_the_hidden_checks_the_visible_checks_judge_as_the_grader_does(l
     assert not differ, differ
 
 
-@pytest.mark.parametrize("lab", RECORDED)
-def test_a_seed_that_was_not_recorded_is_told_where_it_runs(lab, tmp_path):
+def test_a_seed_that_was_not_recorded_is_told_where_it_runs(tmp_path):
     empty = tmp_path / "none"
     empty.mkdir()
-    name = next(c.name for calls in check_calls(lab).values() for c in calls
-                if c.name in ("lab03.gae",))
-    code = (f"from rlcourse.checks import run_check\n"
-            f"from rlcourse.reference.{lab} import gae\n"
-            f"print(run_check({name!r}, gae, seed=7).message)\n")
+    code = ("from rlcourse.checks import run_check\n"
+            "from rlcourse.reference.lab03_policy_gradients import gae\n"
+            "print(run_check('lab03.gae', gae, seed=7).message)\n")
     env = {**os.environ, "RLCOURSE_HIDDEN_CHECKS": str(empty)}
     result = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                             capture_output=True, text=True, timeout=600)

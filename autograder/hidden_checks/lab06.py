@@ -28,6 +28,28 @@ from rlcourse.checks.lab06 import (
     run_cliff,
     uniform_behaviour,
 )
+from rlcourse.checks.oracles import oracle_def
+
+# ---------------------------------------------------------------------------------------------
+# Oracles the visible checks ask for by name (rlcourse.checks.oracles)
+# ---------------------------------------------------------------------------------------------
+
+
+@oracle_def("lab06.update")
+def update_oracle(q, obs, action, reward, next_obs, next_action, terminated, alpha, gamma,
+                  sarsa):
+    """The lecture's one-step update, from scratch: the TD error and the new ``q[obs,
+    action]``; and the TD errors of two mistakes, bootstrapping from the max (Q-learning's
+    target in SARSA) and bootstrapping through ``terminated``."""
+    if sarsa:
+        bootstrap = q[next_obs, next_action]
+    else:
+        bootstrap = max(q[next_obs])
+    through = reward + gamma * bootstrap - q[obs, action]
+    td_error = reward - q[obs, action] if terminated else through
+    return {"td_error": float(td_error), "value": float(q[obs, action] + alpha * td_error),
+            "max_error": float(reward + gamma * max(q[next_obs]) - q[obs, action]),
+            "through_error": float(through)}
 
 
 @register("lab06.epsilon_greedy", hidden=True)

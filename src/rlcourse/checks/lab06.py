@@ -26,6 +26,7 @@ import numpy as np
 
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, register
+from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, fmt, worst_frequency
 from rlcourse.mdp import evaluate_policy, optimal_q
 from rlcourse.probes import (
@@ -253,16 +254,6 @@ class UpdateCase:
     note: str = ""
 
 
-def expected_update(q: np.ndarray, case: UpdateCase, sarsa: bool) -> tuple[float, float]:
-    """The lecture's target, computed from scratch: returns ``(td_error, new q[obs, action])``."""
-    if case.terminated:
-        bootstrap = 0.0
-    elif sarsa:
-        bootstrap = q[case.next_obs, case.next_action]
-    else:
-        bootstrap = max(q[case.next_obs])
-    td_error = case.reward + case.gamma * bootstrap - q[case.obs, case.action]
-    return td_error, q[case.obs, case.action] + case.alpha * td_error
 
 
 def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bool) -> None:
@@ -276,7 +267,11 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
     describe = f"{name}(q, {shown}){case.note}"
     td_error, after = call(in_kernel(Mutates(update, tuple(args))).run, describe=describe)
     table = np.asarray(after[0])
-    expected_error, expected_value = expected_update(q, case, sarsa)
+    # The lecture's TD error and new value, and two known mistakes' TD errors (rlcourse.checks
+    # .oracles: computed beside the hidden checks, or recorded for a student's package).
+    expected = oracle("lab06.update", q, case.obs, case.action, case.reward, case.next_obs,
+                      case.next_action, case.terminated, case.alpha, case.gamma, sarsa)
+    expected_error, expected_value = expected["td_error"], expected["value"]
     if isinstance(td_error, np.ndarray) and td_error.shape == q.shape:
         fail(f"{describe} returned an array of shape {q.shape}; return the TD error delta, a "
              "float, and change q[obs, action] in place")
@@ -290,16 +285,14 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
         fail(f"{describe} changed q{list(others[0])}; an update changes q[obs, action] only")
     s, a = case.obs, case.action
     if sarsa and not case.terminated and math.isclose(
-            td_error, case.reward + case.gamma * max(q[case.next_obs]) - q[s, a], abs_tol=1e-9) \
+            td_error, expected["max_error"], abs_tol=1e-9) \
             and not math.isclose(td_error, expected_error, abs_tol=1e-9):
         fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from max_a' Q(s', a') "
              f"= {max(q[case.next_obs]):.6g}: that is Q-learning. SARSA bootstraps from Q(s', a') "
              f"of the next action a' the policy chose, Q[{case.next_obs}, {case.next_action}] = "
              f"{q[case.next_obs, case.next_action]:.6g}")
     if case.terminated and not math.isclose(td_error, expected_error, abs_tol=1e-9):
-        through = case.reward + case.gamma * (q[case.next_obs, case.next_action] if sarsa
-                                              else max(q[case.next_obs])) - q[s, a]
-        if math.isclose(td_error, through, abs_tol=1e-9):
+        if math.isclose(td_error, expected["through_error"], abs_tol=1e-9):
             fail(f"{describe} bootstraps through `terminated`: returned delta = {td_error:.6g}, "
                  f"but a terminal state has no future, so the target is just r and delta = r - "
                  f"Q(s, a) = {expected_error:.6g}. Multiply the bootstrap by (1 - terminated)")
