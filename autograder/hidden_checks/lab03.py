@@ -272,21 +272,25 @@ def td_residuals_oracle(batch, values, next_values, gamma):
     return deltas_definition(batch, values, next_values, gamma), mistakes
 
 
+def with_boundary_mistakes(solver, batch, values, next_values, gamma, extra):
+    """``(solver(batch, ...), the usual boundary mistakes followed by ``extra``)``."""
+    return (solver(batch, values, next_values, gamma),
+            advantage_mistakes(batch, values, next_values, gamma, solver) + extra)
+
+
 @oracle_def("lab03.gae")
 def gae_oracle(batch, values, next_values, gamma, lam):
-    want = gae_definition(batch, values, next_values, gamma, lam)
-
-    def solver(b, v, nv, g, lam=lam):
+    def solver(b, v, nv, g):
         return gae_definition(b, v, nv, g, lam)
 
-    mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
+    want, mistakes = with_boundary_mistakes(solver, batch, values, next_values, gamma, [
         (gae_definition(batch, values, next_values, gamma, lam, restart=False),
          "It runs across episode boundaries: the next step after terminated or truncated "
          "belongs to another episode, so restart the backward pass there"),
         (gae_definition(batch, values, next_values, gamma, lam, decay=lam),
          "Each step decays by lambda instead of gamma * lambda: A_t = delta_t + gamma lam "
          "A_t+1"),
-    ]
+    ])
     # The two ends of lambda, as properties of the oracle itself.
     if lam == 0.0:
         assert close(want, deltas_definition(batch, values, next_values, gamma))
@@ -297,17 +301,16 @@ def gae_oracle(batch, values, next_values, gamma, lam):
 
 @oracle_def("lab03.kstep_advantages")
 def kstep_oracle(batch, values, next_values, gamma, k):
-    want = kstep_definition(batch, values, next_values, gamma, k)
-
-    def solver(b, v, nv, g, k=k):
+    def solver(b, v, nv, g):
         return kstep_definition(b, v, nv, g, k)
 
-    mistakes = advantage_mistakes(batch, values, next_values, gamma, solver) + [
-        (kstep_definition(batch, values, next_values, gamma, k - 1) if k > 1 else want + 1e9,
-         f"It sums k - 1 = {k - 1} rewards before bootstrapping; sum k = {k}"),
+    fewer = kstep_definition(batch, values, next_values, gamma, k - 1) if k > 1 else \
+        solver(batch, values, next_values, gamma) + 1e9
+    want, mistakes = with_boundary_mistakes(solver, batch, values, next_values, gamma, [
+        (fewer, f"It sums k - 1 = {k - 1} rewards before bootstrapping; sum k = {k}"),
         (kstep_definition(batch, values, next_values, gamma, k + 1),
          f"It sums k + 1 = {k + 1} rewards before bootstrapping; sum k = {k}"),
-    ]
+    ])
     if k == 1:
         assert close(want, deltas_definition(batch, values, next_values, gamma))
     if k >= len(batch):
