@@ -116,6 +116,14 @@ def repo() -> Path:
     return REPO
 
 
+def hidden_module(lab: str):
+    """The hidden check module of ``lab`` (``"lab05"``), loaded as the grader loads it."""
+    from rlcourse.checks import _load_all
+
+    _load_all(lab, hidden=True)
+    return sys.modules[f"_rlcourse_hidden_{lab}"]
+
+
 def mutants_of(lab: str) -> list:
     """The catalogue of known mistakes of a lab (``tests/mutants/labNN.py``)."""
     import importlib

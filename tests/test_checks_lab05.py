@@ -1,5 +1,6 @@
 """Lab 05's checks, beyond what tests/test_checks.py tests for every lab: the reference
-against closed forms, the checks' independent oracles, the textbook and pymdptoolbox."""
+against closed forms, the independent oracles (with the hidden checks), the textbook and
+pymdptoolbox."""
 
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ from rlcourse.checks import lab05 as checks
 from rlcourse.checks import run_check
 from rlcourse.mdp import TabularMDP, make_gridworld, one_hot, run_episodes
 from rlcourse.reference import lab05_bellman as reference
+from tests.conftest import hidden_module
+
+oracles = hidden_module("lab05")
 
 
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():
@@ -67,7 +71,7 @@ def test_exact_evaluation_is_the_fixed_point_of_the_policy_backup(seed):
     mdp = TabularMDP.random(12, 4, gamma=0.95, seed=seed, n_terminal=3, branching=5)
     pi = rng.dirichlet(np.ones(4), size=12)
     q_pi = reference.evaluate_exact(mdp, pi)
-    np.testing.assert_allclose(q_pi, checks.oracle_q_pi(mdp, pi), atol=1e-10)
+    np.testing.assert_allclose(q_pi, oracles.q_pi_by_pairs(mdp, pi), atol=1e-10)
     np.testing.assert_allclose(reference.backup_pi(mdp, q_pi, pi), q_pi, atol=1e-10)
     np.testing.assert_array_equal(q_pi[mdp.terminal], 0.0)
 
@@ -103,7 +107,7 @@ def test_policy_iteration_and_value_iteration_agree_on_frozen_lake(map_name):
 
 def test_modified_policy_iteration_with_one_backup_is_value_iteration():
     mdp = TabularMDP.random(6, 3, gamma=0.9, seed=7, n_terminal=1)
-    _, _, iterates = checks.oracle_vi(mdp, 1e-10, 5000, keep_iterates=True)
+    _, _, iterates = oracles.vi_trace(mdp, 1e-10, 5000)
     _, _, history = reference.policy_iteration(mdp, k=1, max_iterations=5000)
     for (_, q_i), q_vi in zip(history, iterates, strict=False):
         np.testing.assert_allclose(q_i, q_vi, atol=1e-12)
@@ -114,14 +118,14 @@ def test_greedy_policy_of_frozen_lake_succeeds_as_published():
     mdp = checks.frozen_lake("4x4", gamma=0.99)
     q, _ = reference.value_iteration(mdp, tol=1e-10)
     actions = reference.greedy(q).argmax(axis=1)
-    assert checks.exact_success(mdp, actions, 100) == pytest.approx(0.7402, abs=1e-4)
+    assert oracles.exact_success(mdp, actions, 100) == pytest.approx(0.7402, abs=1e-4)
     returns, lengths = run_episodes(mdp, reference.greedy(q), 10_000, 100, seed=0)
     assert abs(returns.mean() - 0.7402) < 4 * np.sqrt(0.74 * 0.26 / 10_000)
     assert lengths.max() <= 100
     deterministic = checks.frozen_lake("4x4", gamma=0.99, slippery=False)
     q, _ = reference.value_iteration(deterministic, tol=1e-10)
     actions = reference.greedy(q).argmax(axis=1)
-    assert checks.exact_success(deterministic, actions, 100) == pytest.approx(1.0)
+    assert oracles.exact_success(deterministic, actions, 100) == pytest.approx(1.0)
 
 
 def test_gridworld_matches_the_textbook_utilities():
@@ -139,7 +143,7 @@ def test_gridworld_matches_the_textbook_utilities():
 def test_the_sampler_matches_the_exact_success_probability():
     mdp = checks.frozen_lake("4x4", gamma=0.99)
     actions = np.array([0, 3, 3, 3, 0, 0, 0, 0, 3, 1, 0, 0, 0, 2, 1, 0])
-    exact = checks.exact_success(mdp, actions, 50)
+    exact = oracles.exact_success(mdp, actions, 50)
     stderr = np.sqrt(exact * (1 - exact) / 20_000)
     assert abs(checks.sampled_success(mdp, actions, 20_000, 50, seed=0) - exact) < 4 * stderr
     returns, _ = run_episodes(mdp, one_hot(actions, 4), 20_000, 50, seed=1)

@@ -1,6 +1,7 @@
 """Hidden checks for lab 02: further cases that students don't see in their notebook.
 
-They reuse the visible checks' oracles (autograd scores from torch.distributions, closed-form
+The oracles the visible checks ask for by name are defined here, with the grader. The hidden
+cases reuse the visible checks' helpers (autograd scores from torch.distributions, closed-form
 gradients of expectations, finite differences of the tail probability, the checks' own
 standard errors) on shapes and settings the visible checks leave out: per-sample parameters,
 a single sample, extreme spreads, a cosine objective, larger action sets with negative rewards,
@@ -35,6 +36,65 @@ from rlcourse.checks.lab02 import (
     through_the_samples,
     torch_runner,
 )
+from rlcourse.checks.oracles import oracle_def
+from rlcourse.checks.toolkit import standard_errors
+
+# ---------------------------------------------------------------------------------------------
+# Oracles the visible checks ask for by name (rlcourse.checks.oracles): the per-sample terms of
+# a correct estimator, from which a check takes the spread its estimate may have, and the
+# importance-sampled surrogate's value and gradient in closed form.
+# ---------------------------------------------------------------------------------------------
+
+ORACLE_SAMPLES = 200_000  # samples drawn to estimate an estimator's spread
+
+
+def score_function_terms(f, mean, log_std, rng, n: int = ORACLE_SAMPLES) -> np.ndarray:
+    """``(n, 2d)`` terms ``f(x) [(x - mu) / sigma^2, ((x - mu) / sigma)^2 - 1]``."""
+    std = np.exp(log_std)
+    eps = rng.standard_normal((n, mean.shape[0]))
+    fx = f.value(mean + std * eps)[:, None]
+    return np.concatenate([fx * eps / std, fx * (eps**2 - 1)], axis=1)
+
+
+def pathwise_terms(f, mean, log_std, rng, n: int = ORACLE_SAMPLES) -> np.ndarray:
+    """``(n, 2d)`` terms ``[grad f(x), grad f(x) sigma eps]`` with ``x = mu + sigma eps``."""
+    std = np.exp(log_std)
+    eps = rng.standard_normal((n, mean.shape[0]))
+    g = f.grad_x(mean + std * eps)
+    return np.concatenate([g, g * std * eps], axis=1)
+
+
+@oracle_def("lab02.standard_errors")
+def standard_errors_oracle(f, mean, log_std, seed: int, n_samples: int, pathwise: bool):
+    """The standard errors of a correct ``n_samples``-sample estimate of ``grad E[f]``."""
+    terms = (pathwise_terms if pathwise else score_function_terms)(
+        f, mean, log_std, np.random.default_rng(seed))
+    return standard_errors(terms, n_samples)
+
+
+def log_density(x, mean, log_std) -> np.ndarray:
+    z = (x - mean) / np.exp(log_std)
+    return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+
+
+@oracle_def("lab02.is_surrogate")
+def is_surrogate_oracle(x, f_values, old_mean, old_log_std, mean, log_std):
+    """At ``theta``: the surrogate's value, with the inverted ratio and the log-ratio in its
+    place, and its gradient; at ``theta_old``: the score-function estimate it equals there."""
+    log_ratio = log_density(x, mean, log_std) - log_density(x, old_mean, old_log_std)
+    std_old = np.exp(old_log_std)
+    eps = (x - old_mean) / std_old
+    weighted = (np.exp(log_ratio) * f_values)[:, None]
+    z = (x - mean) / np.exp(log_std)
+    return {
+        "value": float(np.mean(np.exp(log_ratio) * f_values)),
+        "inverted": float(np.mean(np.exp(-log_ratio) * f_values)),
+        "log_ratio": float(np.mean(log_ratio * f_values)),
+        "sf": np.concatenate([(f_values[:, None] * eps / std_old).mean(0),
+                              (f_values[:, None] * (eps**2 - 1)).mean(0)]),
+        "grad": np.concatenate([(weighted * z / np.exp(log_std)).mean(0),
+                                (weighted * (z**2 - 1)).mean(0)]),
+    }
 
 
 @register("lab02.gaussian_score", hidden=True)

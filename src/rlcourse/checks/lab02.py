@@ -4,7 +4,9 @@ the gradient of a step, and the importance-sampled surrogate.
 The oracles are independent of the reference solution: per-sample scores from
 ``torch.distributions`` and autograd, closed-form gradients of expectations (linear, quadratic,
 cosine, step and reward-table objectives), finite differences of the Gaussian tail probability
-written with ``math.erfc``, and standard errors from the checks' own large samples. Estimates
+written with ``math.erfc``, and standard errors of a correct estimator from 200 000 of its
+terms (asked of the hidden checks' oracles by name, or read from the answers recorded for the
+notebook's seeds, like the importance-sampled surrogate's closed forms). Estimates
 are compared with the closed forms within a stated number of standard errors (5, so a correct
 estimator fails about once in two million comparisons). Where an answer is wrong, the checks
 compare it with what known mistakes give and name the mistake.
@@ -23,6 +25,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.checks import call, fail, gradient, register, toolkit
+from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import (  # noqa: F401  (hidden checks import them from here)
     Z_TOL,
     check_reproducible,
@@ -46,9 +49,6 @@ from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's 
     tail_probability,
 )
 
-ORACLE_SAMPLES = 200_000  # samples the checks draw to estimate an estimator's spread
-
-
 # ---------------------------------------------------------------------------------------------
 # Objectives f(x): portable, recording, with closed-form gradients of their expectations
 # ---------------------------------------------------------------------------------------------
@@ -69,20 +69,6 @@ def as_array(value, describe: str, shape: tuple[int, ...], what: str = "") -> np
 def as_pair(value, describe: str, shapes, names: tuple[str, str]):
     """:func:`rlcourse.checks.toolkit.as_pair`, advising log space for non-finite values."""
     return toolkit.as_pair(value, describe, shapes, names, finite_hint=LOG_SPACE)
-
-
-
-
-
-
-
-
-
-
-
-
-
-
 
 
 def compare_estimate(got: np.ndarray, exact: np.ndarray, se: np.ndarray, describe: str,
@@ -117,24 +103,6 @@ def compare_estimate(got: np.ndarray, exact: np.ndarray, se: np.ndarray, describ
     fail(f"{describe}: {names[i]} = {got[i]:.4g}, but the exact gradient is {exact[i]:.4g}; a "
          f"correct {n_samples}-sample estimate lies within {Z_TOL:g} standard errors "
          f"(±{Z_TOL * se[i]:.3g}), this one is {z[i]:.0f} away. {hint}")
-
-
-def gaussian_sf_terms(f: GaussianObjective, mean: np.ndarray, log_std: np.ndarray,
-                      rng: np.random.Generator, n: int = ORACLE_SAMPLES) -> np.ndarray:
-    """``(n, 2d)`` score-function terms ``f(x) [(x - mu) / sigma^2, ((x - mu) / sigma)^2 - 1]``."""
-    std = np.exp(log_std)
-    eps = rng.standard_normal((n, mean.shape[0]))
-    fx = f.value(mean + std * eps)[:, None]
-    return np.concatenate([fx * eps / std, fx * (eps**2 - 1)], axis=1)
-
-
-def gaussian_pathwise_terms(f: GaussianObjective, mean: np.ndarray, log_std: np.ndarray,
-                            rng: np.random.Generator, n: int = ORACLE_SAMPLES) -> np.ndarray:
-    """``(n, 2d)`` pathwise terms ``[grad f(x), grad f(x) sigma eps]``, ``x = mu + sigma eps``."""
-    std = np.exp(log_std)
-    eps = rng.standard_normal((n, mean.shape[0]))
-    g = f.grad_x(mean + std * eps)
-    return np.concatenate([g, g * std * eps], axis=1)
 
 
 def component_names(d: int) -> list[str]:
@@ -201,8 +169,6 @@ def check_variance_scaling(run: Callable[[int, int], np.ndarray], describe: str,
              f"n_samples={large}, a ratio of {ratio:.3g}; an average of n independent terms has "
              f"variance proportional to 1/n, so the ratio should be about {expected:g} (within a "
              f"factor of 4).{why}")
-
-
 
 
 def random_gaussian(rng: np.random.Generator, d: int) -> tuple[np.ndarray, np.ndarray]:
@@ -371,8 +337,7 @@ def run_sf_gaussian(sf_gradient_gaussian: Callable, f: GaussianObjective, mean: 
     check_points(f, describe, n_samples, mean, log_std, GAUSSIAN_SAMPLER)
     got = np.concatenate([grad_mean, grad_log_std])
     exact = f.exact_gradient(mean, log_std)
-    se = standard_errors(gaussian_sf_terms(f, mean, log_std, np.random.default_rng(seed + 7)),
-                         n_samples)
+    se = oracle("lab02.standard_errors", f.fresh(), mean, log_std, seed + 7, n_samples, False)
     compare_estimate(got, exact, se, describe, component_names(d), n_samples,
                      "The estimate is mean_i f(x_i) grad log p(x_i), from your gaussian_score.")
 
@@ -506,9 +471,7 @@ def run_torch_estimator(fn: Callable, fn_name: str, f: GaussianObjective, mean: 
     got = _torch_call(fn, f, mean, log_std, n_samples, seed, describe)
     check_points(f, describe, n_samples, mean, log_std, TORCH_SAMPLER)
     exact = f.exact_gradient(mean, log_std)
-    terms = (gaussian_pathwise_terms if pathwise else gaussian_sf_terms)(
-        f, mean, log_std, np.random.default_rng(seed + 11))
-    se = standard_errors(terms, n_samples)
+    se = oracle("lab02.standard_errors", f.fresh(), mean, log_std, seed + 11, n_samples, pathwise)
     compare_estimate(got, exact, se, describe, component_names(d), n_samples, hint,
                      list(candidates))
 
@@ -624,9 +587,8 @@ def run_step_gradient(step_gradient: Callable, threshold: float, mean: float, lo
              "gives: f is flat wherever its derivative exists, so no gradient flows through x. "
              "The probability still changes with mean and log_std; estimate it with the "
              "score-function estimator, mean_i f(x_i) grad log p(x_i)")
-    terms = gaussian_sf_terms(step, np.array([mean]), np.array([log_std]),
-                              np.random.default_rng(seed + 13))
-    se = standard_errors(terms, n_samples)
+    se = oracle("lab02.standard_errors", step, np.array([mean]), np.array([log_std]), seed + 13,
+                n_samples, False)
     compare_estimate(estimate, truth, se, describe, ["estimate[0] (d/dmean)",
                                                      "estimate[1] (d/dlog_std)"], n_samples,
                      "Estimate it with your sf_gradient_gaussian and f(x) = 1[x > threshold].")
@@ -651,11 +613,6 @@ def check_step_gradient(step_gradient: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-def _log_density(x: np.ndarray, mean: np.ndarray, log_std: np.ndarray) -> np.ndarray:
-    z = (x - mean) / np.exp(log_std)
-    return (-0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-
-
 def run_is_surrogate(is_surrogate: Callable, old_mean: np.ndarray, old_log_std: np.ndarray,
                      step: np.ndarray, n_samples: int, seed: int) -> None:
     """Value and gradient of ``is_surrogate`` at theta_old and at theta_old + step."""
@@ -666,6 +623,8 @@ def run_is_surrogate(is_surrogate: Callable, old_mean: np.ndarray, old_log_std: 
     x = old_mean + np.exp(old_log_std) * rng.standard_normal((n_samples, d))
     f = Quadratic(rng.uniform(0.5, 2.0, size=d), rng.uniform(-1, 1, size=d))
     f_values = f.value(x)
+    mean, log_std = old_mean + step[:d], old_log_std + step[d:]
+    want = oracle("lab02.is_surrogate", x, f_values, old_mean, old_log_std, mean, log_std)
     tensors = [torch.tensor(v) for v in (x, f_values, old_mean, old_log_std)]
     label = (f"is_surrogate(mean, log_std, x ({n_samples}, {d}) drawn from theta_old, "
              f"f_values ({n_samples},), old_mean={old_mean.round(3).tolist()}, "
@@ -698,38 +657,28 @@ def run_is_surrogate(is_surrogate: Callable, old_mean: np.ndarray, old_log_std: 
              f"{average:.6g}. {message or ''}")
 
     # Away from theta_old: an importance-weighted average.
-    mean, log_std = old_mean + step[:d], old_log_std + step[d:]
     got = value(mean, log_std, "theta = theta_old + step")
-    log_ratio = _log_density(x, mean, log_std) - _log_density(x, old_mean, old_log_std)
-    want = float(np.mean(np.exp(log_ratio) * f_values))
-    if not math.isclose(got, want, rel_tol=1e-7, abs_tol=1e-9):
+    if not math.isclose(got, want["value"], rel_tol=1e-7, abs_tol=1e-9):
         message = diagnose(np.array(got), [
             (np.array(average), "It equals mean(f_values), as if every ratio were 1: the "
                                 "denominator must be the density of the distribution that drew "
                                 "the samples, p_theta_old(x), built from old_mean and "
                                 "old_log_std, not from theta"),
-            (np.array(np.mean(np.exp(-log_ratio) * f_values)),
+            (np.array(want["inverted"]),
              "You inverted the ratio: it is p_theta(x) / p_theta_old(x)"),
-            (np.array(np.mean(log_ratio * f_values)),
+            (np.array(want["log_ratio"]),
              "You used the log-ratio; the ratio is exp(log p_theta(x) - log p_theta_old(x))"),
         ], atol=1e-9, rtol=1e-7)
         fail(f"{label} at theta = theta_old + step is {got:.6g}, expected "
-             f"mean(p_theta(x) / p_theta_old(x) * f_values) = {want:.6g}. {message or ''}")
+             f"mean(p_theta(x) / p_theta_old(x) * f_values) = {want['value']:.6g}. "
+             f"{message or ''}")
 
     # The gradient at theta_old is the score-function estimate from the same samples.
-    std = np.exp(old_log_std)
-    eps = (x - old_mean) / std
-    sf = np.concatenate([(f_values[:, None] * eps / std).mean(0),
-                         (f_values[:, None] * (eps**2 - 1)).mean(0)])
-    check_surrogate_autograd(is_surrogate, label, old_mean, old_log_std, tensors, sf,
+    check_surrogate_autograd(is_surrogate, label, old_mean, old_log_std, tensors, want["sf"],
                              "theta = theta_old", "the score-function estimate from the same "
                              "samples, mean_i f(x_i) grad log p_theta_old(x_i)")
     # Away from theta_old: the gradient of the weighted average, from the closed form.
-    ratio_f = (np.exp(log_ratio) * f_values)[:, None]
-    std = np.exp(log_std)
-    z = (x - mean) / std
-    want_grad = np.concatenate([(ratio_f * z / std).mean(0), (ratio_f * (z**2 - 1)).mean(0)])
-    check_surrogate_autograd(is_surrogate, label, mean, log_std, tensors, want_grad,
+    check_surrogate_autograd(is_surrogate, label, mean, log_std, tensors, want["grad"],
                              "theta = theta_old + step",
                              "mean_i ratio_i f(x_i) grad log p_theta(x_i)")
 

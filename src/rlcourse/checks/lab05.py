@@ -1,12 +1,13 @@
 """Visible checks for lab 05: value functions, backups, evaluation, value and policy iteration.
 
-The oracles here are written independently of the reference solution and differently from it:
-look-aheads by ``einsum`` over ``R[s, a, s']`` instead of ``P @ v``, policy evaluation by a
-linear solve in the ``(n_states * n_actions)``-dimensional space of Q-functions instead of the
-space of V-functions, closed forms on a two-state chain, and success rates from a sampler of
-their own. Where a student's answer is wrong, the checks compare it with the answers that known
-mistakes give (no terminal mask, a forgotten gamma, the wrong axis, in-place updates ...) and
-name the mistake. The helpers are reused by ``autograder/hidden_checks/lab05.py``.
+The answers these checks compare with, and what each known mistake (no terminal mask, a
+forgotten gamma, the wrong axis, in-place updates ...) gives instead, come from the oracles
+of ``autograder/hidden_checks/lab05.py`` by name (:mod:`rlcourse.checks.oracles`), or from
+the answers recorded for the notebook's seeds. What stays here: the cases, closed forms on a
+two-state chain and a three-state line, properties (contraction, monotone improvement, the
+gamma^k bound), a success-rate sampler, and the messages. Where the input depends on a
+student's answer (the policies policy iteration visits), ``V^pi`` comes from the library's
+:func:`rlcourse.mdp.evaluate_policy`. The ``run_*`` helpers are reused by the hidden checks.
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from rlcourse.checks import CheckFailure, call, fail, register
+from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import as_array
-from rlcourse.mdp import TabularMDP
+from rlcourse.mdp import TabularMDP, evaluate_policy
 
 GREEDY_ATOL = 1e-8  # the default tie tolerance of greedy(q, atol)
 
@@ -116,100 +118,6 @@ def frozen_lake(map_name: str = "4x4", gamma: float = 0.99, slippery: bool = Tru
 # ---------------------------------------------------------------------------------------------
 
 
-def masked(mdp: TabularMDP, v: np.ndarray) -> np.ndarray:
-    """``v`` with terminal states set to 0."""
-    return np.where(mdp.terminal, 0.0, v)
-
-
-def oracle_q_from_v(mdp: TabularMDP, v: np.ndarray, *, mask: bool = True,
-                    gamma: float | None = None, R: np.ndarray | None = None) -> np.ndarray:
-    """``sum_s' P[s, a, s'] (R[s, a, s'] + gamma v[s'])``; the keywords build known mistakes."""
-    gamma = mdp.gamma if gamma is None else gamma
-    R = mdp.R if R is None else R
-    v_next = masked(mdp, v) if mask else np.asarray(v, dtype=np.float64)
-    return np.einsum("sat,sat->sa", mdp.P, R + gamma * v_next[None, None, :])
-
-
-def oracle_backup_pi(mdp: TabularMDP, q: np.ndarray, pi: np.ndarray, **mistake) -> np.ndarray:
-    """``B^pi q`` (keywords as in :func:`oracle_q_from_v`)."""
-    return oracle_q_from_v(mdp, np.einsum("sa,sa->s", pi, q), **mistake)
-
-
-def oracle_backup_opt(mdp: TabularMDP, q: np.ndarray, **mistake) -> np.ndarray:
-    """``B q`` (keywords as in :func:`oracle_q_from_v`)."""
-    return oracle_q_from_v(mdp, np.max(q, axis=1), **mistake)
-
-
-def oracle_q_pi(mdp: TabularMDP, pi: np.ndarray, gamma: float | None = None) -> np.ndarray:
-    """``Q^pi`` by a linear solve over state-action pairs: ``(I - gamma T_pi) q = r``.
-
-    ``T_pi[(s, a), (s', a')] = P[s, a, s'] (1 - terminal[s']) pi(a' | s')``. Past 64 pairs the
-    same equation is solved for ``V^pi`` over states instead: LAPACK turns multithreaded above
-    about 100 unknowns, which on a busy two-core machine costs a hundred times more.
-    """
-    gamma = mdp.gamma if gamma is None else gamma
-    n_states, n_actions = mdp.n_states, mdp.n_actions
-    keep = (~mdp.terminal).astype(np.float64)
-    r = np.einsum("sat,sat->sa", mdp.P, mdp.R)
-    if n_states * n_actions <= 64:
-        T = np.einsum("sat,t,tb->satb", mdp.P, keep, pi).reshape(n_states * n_actions, -1)
-        q = np.linalg.solve(np.eye(n_states * n_actions) - gamma * T, r.reshape(-1))
-        return q.reshape(n_states, n_actions)
-    T = np.einsum("sa,sat,t->st", pi, mdp.P, keep)
-    v = np.linalg.solve(np.eye(n_states) - gamma * T, np.einsum("sa,sa->s", pi, r))
-    return r + gamma * np.einsum("sat,t,t->sa", mdp.P, keep, v)
-
-
-def oracle_greedy(q: np.ndarray, atol: float = GREEDY_ATOL) -> np.ndarray:
-    """One-hot greedy policy, ties (within ``atol``) to the lowest index, written with a loop."""
-    q = np.asarray(q, dtype=np.float64)
-    actions = np.empty(q.shape[0], dtype=np.int64)
-    for s, row in enumerate(q):
-        actions[s] = next(a for a in range(row.shape[0]) if row[a] >= row.max() - atol)
-    return deterministic(actions, q.shape[1])
-
-
-def oracle_vi(mdp: TabularMDP, tol: float, max_iterations: int, *, gauss_seidel: bool = False,
-              gamma: float | None = None, keep_iterates: bool = False):
-    """Value iteration from 0 as the lab specifies it: ``(q, history)`` (and the iterates).
-
-    With ``gauss_seidel`` each state's row is updated in place, in state order: the mistake the
-    checks name when the history matches it.
-    """
-    gamma = mdp.gamma if gamma is None else gamma
-    q = np.zeros((mdp.n_states, mdp.n_actions))
-    history, iterates = [], []
-    for _ in range(max_iterations):
-        if gauss_seidel:
-            q_next = q.copy()
-            for s in range(mdp.n_states):
-                q_next[s] = oracle_backup_opt(mdp, q_next, gamma=gamma)[s]
-        else:
-            q_next = oracle_backup_opt(mdp, q, gamma=gamma)
-        change = float(np.max(np.abs(q_next - q)))
-        history.append(change)
-        q = q_next
-        if keep_iterates:
-            iterates.append(q)
-        if change < tol:
-            break
-    if keep_iterates:
-        return q, np.array(history), iterates
-    return q, np.array(history)
-
-
-def oracle_q_star(mdp: TabularMDP) -> np.ndarray:
-    """``Q*`` exactly: policy iteration with state-action linear solves, from greedy(r)."""
-    pi = oracle_greedy(np.einsum("sat,sat->sa", mdp.P, mdp.R))
-    for _ in range(500):
-        q = oracle_q_pi(mdp, pi)
-        pi_next = oracle_greedy(q)
-        if np.array_equal(pi_next, pi):
-            return q
-        pi = pi_next
-    raise RuntimeError(f"the oracle's policy iteration did not settle on {label(mdp)}")
-
-
 def sampled_success(mdp: TabularMDP, actions: np.ndarray, n_episodes: int, max_steps: int,
                     seed: int) -> float:
     """Fraction of ``n_episodes`` episodes with positive return, sampled from the model.
@@ -238,20 +146,6 @@ def sampled_success(mdp: TabularMDP, actions: np.ndarray, n_episodes: int, max_s
 def _vector_draw(rows: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Per row of cumulative probabilities, the first index whose value exceeds ``u * total``."""
     return np.argmax(rows > (u * rows[:, -1])[:, None], axis=1)
-
-
-def exact_success(mdp: TabularMDP, actions: np.ndarray, max_steps: int) -> float:
-    """Probability that a deterministic policy reaches the goal within ``max_steps``.
-
-    For MDPs like FrozenLake, whose only reward is 1 on arrival at the goal.
-    """
-    states = np.arange(mdp.n_states)
-    P_pi = mdp.P[states, actions]
-    r_pi = np.einsum("st,st->s", P_pi, mdp.R[states, actions])
-    value = np.zeros(mdp.n_states)
-    for _ in range(max_steps):
-        value = r_pi + P_pi @ value
-    return float(mdp.initial @ value)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,26 +213,6 @@ def wrong_axis_hint(n_states: int, n_actions: int) -> dict[tuple[int, ...], str]
 # ---------------------------------------------------------------------------------------------
 
 
-def q_from_v_mistakes(mdp: TabularMDP, v: np.ndarray) -> list[tuple[np.ndarray, str]]:
-    """What ``q_from_v`` returns under the known mistakes, each with the message naming it."""
-    terminal = np.flatnonzero(mdp.terminal).tolist()
-    return [
-        (oracle_q_from_v(mdp, v, mask=False),
-         f"it does not mask terminal states: it used v at terminal state(s) {terminal}. A "
-         "terminal next state is worth 0 whatever v holds there: use "
-         "np.where(mdp.terminal, 0, v) (or v * ~mdp.terminal) before the expectation"),
-        (oracle_q_from_v(mdp, v, R=np.transpose(mdp.R, (2, 1, 0))),
-         "it uses the rewards of the wrong transition, R[s', a, s] instead of R[s, a, s']. "
-         "The reward of taking a in s and landing in s' is R[s, a, s']; its expectation is "
-         "mdp.expected_reward()"),
-        (oracle_q_from_v(mdp, v, gamma=1.0),
-         "it forgets gamma: the value of the next state is discounted, r(s, a) + gamma "
-         "sum_s' P[s, a, s'] V(s')"),
-        (oracle_q_from_v(mdp, v, mask=False, gamma=1.0),
-         "it forgets gamma and does not mask terminal states"),
-    ]
-
-
 def run_q_from_v(q_from_v: Callable, mdp: TabularMDP, v: np.ndarray, name: str = "v",
                  expected: np.ndarray | None = None) -> np.ndarray:
     """Call ``q_from_v`` and compare with the oracle; return the result."""
@@ -347,8 +221,8 @@ def run_q_from_v(q_from_v: Callable, mdp: TabularMDP, v: np.ndarray, name: str =
     got = as_array(call(q_from_v, mdp, v_in, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(np.asarray(v, dtype=np.float64), v_in, describe, "v")
-    expected = oracle_q_from_v(mdp, v) if expected is None else expected
-    expect_close(got, expected, describe, FORMULA_Q, q_from_v_mistakes(mdp, v))
+    want, mistakes = oracle("lab05.q_from_v", mdp, np.asarray(v, dtype=np.float64))
+    expect_close(got, want if expected is None else expected, describe, FORMULA_Q, mistakes)
     terminal_rows_zero(got, mdp, describe)
     return got
 
@@ -397,15 +271,8 @@ def run_v_from_q(v_from_q: Callable, q: np.ndarray, pi: np.ndarray, describe: st
                    hints=wrong_axis_hint(n_states, n_actions))
     expect_unchanged(q, q_in, describe, "q")
     expect_unchanged(pi, pi_in, describe, "pi")
-    expected = np.einsum("sa,sa->s", pi, q) if expected is None else expected
-    wrong = [
-        (q.max(axis=1), "it takes the max over actions; V^pi averages Q over pi(a|s) (the max "
-                        "is the value of the greedy policy, not of pi)"),
-        ((pi * q).sum(axis=0), "it sums over the wrong axis (states, axis 0); sum over the "
-                               "actions of each state, axis=1"),
-        (q.mean(axis=1), "it averages Q uniformly over actions; weight each action by pi(a|s)"),
-    ]
-    expect_close(got, expected, describe, V_FORMULA, wrong)
+    want, mistakes = oracle("lab05.v_from_q", q, pi)
+    expect_close(got, want if expected is None else expected, describe, V_FORMULA, mistakes)
     return got
 
 
@@ -443,18 +310,8 @@ def run_advantage(advantage: Callable, q: np.ndarray, pi: np.ndarray, describe: 
     q_in, pi_in = q.copy(), pi.copy()
     got = as_array(call(advantage, q_in, pi_in, describe=describe), describe, q.shape)
     expect_unchanged(q, q_in, describe, "q")
-    v = np.einsum("sa,sa->s", pi, q)
-    expected = q - v[:, None] if expected is None else expected
-    wrong = []
-    if q.shape[0] == q.shape[1]:
-        wrong.append((q - v[None, :], "it subtracts V along the wrong axis: A[s, a] = Q[s, a] - "
-                                      "V[s] needs v[:, None], one V per row (state)"))
-    wrong += [
-        (q - q.max(axis=1, keepdims=True), "it subtracts max_a Q(s, a); the advantage of pi "
-                                           "subtracts V^pi(s) = sum_a pi(a|s) Q(s, a)"),
-        (v[:, None] - q, "its sign is flipped: A = Q - V"),
-    ]
-    expect_close(got, expected, describe, A_FORMULA, wrong)
+    want, mistakes = oracle("lab05.advantage", q, pi)
+    expect_close(got, want if expected is None else expected, describe, A_FORMULA, mistakes)
     mean = np.einsum("sa,sa->s", pi, got)
     if not np.allclose(mean, 0.0, atol=1e-8):
         fail(f"{describe}: sum_a pi(a|s) A(s, a) should be 0 in every state, got "
@@ -496,19 +353,8 @@ def run_backup_pi(backup_pi: Callable, mdp: TabularMDP, q: np.ndarray, pi: np.nd
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(q, q_in, describe, "q")
     expect_unchanged(pi, pi_in, describe, "pi")
-    expected = oracle_backup_pi(mdp, q, pi) if expected is None else expected
-    terminal = np.flatnonzero(mdp.terminal).tolist()
-    wrong = [
-        (oracle_backup_pi(mdp, q, pi, mask=False),
-         f"it does not mask terminal states: it backed up q at terminal state(s) {terminal}. "
-         "A terminal next state is worth 0 whatever q holds there"),
-        (oracle_backup_opt(mdp, q),
-         "it takes the max over next actions, which is the optimality backup B. B^pi averages "
-         "over the policy: sum_a' pi(a'|s') Q(s', a')"),
-        (oracle_backup_pi(mdp, q, pi, gamma=1.0),
-         "it forgets gamma: the next state's value is discounted"),
-    ]
-    expect_close(got, expected, describe, FORMULA_B_PI, wrong)
+    want, mistakes = oracle("lab05.backup_pi", mdp, q, pi)
+    expect_close(got, want if expected is None else expected, describe, FORMULA_B_PI, mistakes)
     terminal_rows_zero(got, mdp, describe)
     return got
 
@@ -528,7 +374,7 @@ def check_backup_pi(backup_pi: Callable, *, seed: int = 0) -> int:
     # The fixed point: B^pi Q^pi = Q^pi, with Q^pi from a linear solve.
     mdp = random_mdp(6, 3, gamma=0.95, seed=300 + seed, n_terminal=2, branching=4)
     pi = random_policy(rng, 6, 3)
-    q_pi = oracle_q_pi(mdp, pi)
+    q_pi = oracle("lab05.q_pi", mdp, pi)
     run_backup_pi(backup_pi, mdp, q_pi, pi, "Q^pi, pi", expected=q_pi)
     n += 1
 
@@ -555,22 +401,8 @@ def run_backup_opt(backup_opt: Callable, mdp: TabularMDP, q: np.ndarray, name: s
     got = as_array(call(backup_opt, mdp, q_in, describe=describe), describe,
                    (mdp.n_states, mdp.n_actions))
     expect_unchanged(q, q_in, describe, "q")
-    expected = oracle_backup_opt(mdp, q) if expected is None else expected
-    terminal = np.flatnonzero(mdp.terminal).tolist()
-    wrong = [
-        (oracle_backup_opt(mdp, q, mask=False),
-         f"it does not mask terminal states: it backed up q at terminal state(s) {terminal}. "
-         "A terminal next state is worth 0 whatever q holds there"),
-        (oracle_q_from_v(mdp, q.max(axis=0)) if mdp.n_states == mdp.n_actions else None,
-         "it takes the max over the wrong axis (over states, axis 0); V(s') = max_a' Q(s', a') "
-         "is a max over the actions of each state, axis=1"),
-        (oracle_q_from_v(mdp, q.mean(axis=1)),
-         "it averages over next actions; the optimality backup takes the max over them"),
-        (oracle_backup_opt(mdp, q, gamma=1.0),
-         "it forgets gamma: the next state's value is discounted"),
-    ]
-    expect_close(got, expected, describe, FORMULA_B,
-                 [(c, m) for c, m in wrong if c is not None])
+    want, mistakes = oracle("lab05.backup_opt", mdp, q)
+    expect_close(got, want if expected is None else expected, describe, FORMULA_B, mistakes)
     terminal_rows_zero(got, mdp, describe)
     return got
 
@@ -624,8 +456,8 @@ def run_greedy(greedy: Callable, q: np.ndarray, describe: str, atol: float | Non
                    hints=wrong_axis_hint(n_states, n_actions))
     expect_unchanged(q, q_in, describe, "q")
     tol = GREEDY_ATOL if atol is None else atol
-    expected = oracle_greedy(q, tol) if expected_actions is None \
-        else deterministic(expected_actions, n_actions)
+    want = oracle("lab05.greedy", q, tol)
+    expected = want if expected_actions is None else deterministic(expected_actions, n_actions)
     if np.array_equal(got, expected):
         return got
     one_hot = np.isin(got, (0.0, 1.0)).all() and np.allclose(got.sum(axis=1), 1.0)
@@ -713,32 +545,6 @@ def call_solve(fn: Callable, *args, describe: str, gamma: float):
         raise CheckFailure(f"{failure}. {hint}") from None
 
 
-def evaluate_exact_mistakes(mdp: TabularMDP, pi: np.ndarray) -> list[tuple[np.ndarray, str]]:
-    """What ``evaluate_exact`` returns under the known mistakes (where the system is solvable)."""
-    out = []
-    keep = (~mdp.terminal).astype(np.float64)
-    r_pi = np.einsum("sa,sat,sat->s", pi, mdp.P, mdp.R)
-    P_pi = np.einsum("sa,sat->st", pi, mdp.P)
-    n_states = mdp.n_states
-    for matrix, message in [
-        (np.eye(n_states) - P_pi * keep,
-         "it forgets gamma in the linear system: solve (I - gamma P_pi D) V = r_pi"),
-        (np.eye(n_states) - mdp.gamma * P_pi.T * keep[:, None],
-         "it uses P_pi transposed: P_pi[s, s'] = sum_a pi(a|s) P[s, a, s'] has one row per "
-         "current state s (einsum 'sa,sat->st')"),
-        (np.eye(n_states) - mdp.gamma * P_pi.T * keep,
-         "it uses P_pi transposed: P_pi[s, s'] = sum_a pi(a|s) P[s, a, s'] has one row per "
-         "current state s (einsum 'sa,sat->st')"),
-    ]:
-        try:
-            v = np.linalg.solve(matrix, r_pi)
-        except np.linalg.LinAlgError:
-            continue
-        out.append((oracle_q_from_v(mdp, v), message))
-        out.append((oracle_q_from_v(mdp, v, gamma=1.0), message))
-    return out
-
-
 def run_evaluate_exact(evaluate_exact: Callable, mdp: TabularMDP, pi: np.ndarray, name: str,
                        expected: np.ndarray | None = None) -> np.ndarray:
     """Call ``evaluate_exact`` and compare with the state-action linear solve."""
@@ -747,11 +553,11 @@ def run_evaluate_exact(evaluate_exact: Callable, mdp: TabularMDP, pi: np.ndarray
     got = as_array(call_solve(evaluate_exact, mdp, pi_in, describe=describe, gamma=mdp.gamma),
                    describe, (mdp.n_states, mdp.n_actions))
     expect_unchanged(pi, pi_in, describe, "pi")
-    expected = oracle_q_pi(mdp, pi) if expected is None else expected
-    expect_close(got, expected, describe,
+    want, mistakes = oracle("lab05.evaluate_exact", mdp, pi)
+    expect_close(got, want if expected is None else expected, describe,
                  "Q^pi solves Q = B^pi Q: solve (I - gamma P_pi D) V = r_pi, then "
                  "Q = q_from_v(mdp, V)",
-                 evaluate_exact_mistakes(mdp, pi), atol=1e-7, rtol=1e-7)
+                 mistakes, atol=1e-7, rtol=1e-7)
     terminal_rows_zero(got, mdp, describe)
     return got
 
@@ -798,41 +604,6 @@ def check_evaluate_exact(evaluate_exact: Callable, *, seed: int = 0) -> int:
     return n
 
 
-def evaluate_iterative_mistakes(mdp: TabularMDP, pi: np.ndarray, k: int, q0: np.ndarray,
-                                q0_given: bool = True) -> list[tuple[np.ndarray, str]]:
-    """What ``evaluate_iterative`` returns under the known mistakes."""
-    def iterate(n_backups, **mistake):
-        q = q0.copy()
-        for _ in range(n_backups):
-            q = oracle_backup_pi(mdp, q, pi, **mistake)
-        return q
-
-    gauss_seidel = q0.copy()
-    for _ in range(k):
-        for s in range(mdp.n_states):
-            gauss_seidel[s] = oracle_backup_pi(mdp, gauss_seidel, pi)[s]
-    out = [
-        (gauss_seidel,
-         "it updates the table in place, state by state, so later states already see the new "
-         "values of earlier ones (Gauss-Seidel). The backups must be synchronous (Jacobi): "
-         "compute the whole new table from the previous one, q = backup_pi(mdp, q, pi)"),
-        (iterate(k, mask=False),
-         "it does not mask terminal states: a terminal next state is worth 0 whatever q0 holds"),
-        (iterate(k, gamma=1.0), "it forgets gamma in the backups"),
-    ]
-    if q0_given and np.abs(q0).max() > 0:
-        from_zeros = np.zeros_like(q0)
-        for _ in range(k):
-            from_zeros = oracle_backup_pi(mdp, from_zeros, pi)
-        out.append((from_zeros, "it ignores q0 and starts from zeros; start from a copy of q0 "
-                                "when it is given (policy iteration relies on it)"))
-    if k >= 1:
-        out.append((iterate(k - 1),
-                    f"it ran {k - 1} backups; it should run exactly k = {k} backups"))
-    out.append((iterate(k + 1), f"it ran {k + 1} backups; it should run exactly k = {k} backups"))
-    return out
-
-
 def run_evaluate_iterative(evaluate_iterative: Callable, mdp: TabularMDP, pi: np.ndarray, k: int,
                            q0: np.ndarray | None, names: str) -> np.ndarray:
     """Call ``evaluate_iterative`` and compare with ``k`` oracle backups."""
@@ -849,13 +620,10 @@ def run_evaluate_iterative(evaluate_iterative: Callable, mdp: TabularMDP, pi: np
             fail(f"{describe} returned an array that shares memory with q0; return a new array "
                  "(np.array(q0) makes a copy)")
     start = np.zeros((mdp.n_states, mdp.n_actions)) if q0 is None else q0
-    expected = start.copy()
-    for _ in range(k):
-        expected = oracle_backup_pi(mdp, expected, pi)
+    expected, mistakes = oracle("lab05.evaluate_iterative", mdp, pi, k, start, q0 is not None)
     expect_close(got, expected, describe, f"apply q <- B^pi q exactly k = {k} times from q0 "
                  f"(zeros if None). {FORMULA_B_PI}",
-                 evaluate_iterative_mistakes(mdp, pi, k, start, q0 is not None), atol=1e-9,
-                 rtol=1e-9)
+                 mistakes, atol=1e-9, rtol=1e-9)
     if k >= 1:
         terminal_rows_zero(got, mdp, describe)
     return got
@@ -885,7 +653,7 @@ def check_evaluate_iterative(evaluate_iterative: Callable, *, seed: int = 0) -> 
     q0 = rng.normal(size=(6, 2))
     k = 40
     got = run_evaluate_iterative(evaluate_iterative, mdp, pi, k, q0, "stochastic pi")
-    q_pi = oracle_q_pi(mdp, pi)
+    q_pi = oracle("lab05.q_pi", mdp, pi)
     bound = mdp.gamma**k * np.abs(q0 - q_pi).max()
     if np.abs(got - q_pi).max() > bound + 1e-9:
         fail(f"evaluate_iterative({label(mdp)}, pi, k={k}) is {np.abs(got - q_pi).max():.3g} "
@@ -926,23 +694,16 @@ def run_value_iteration(value_iteration: Callable, mdp: TabularMDP, tol: float,
     describe = f"value_iteration({label(mdp)}, tol={tol:g}, max_iterations={max_iterations})"
     q, history = vi_result(call(value_iteration, mdp, tol, max_iterations, describe=describe),
                            describe, mdp)
-    q_ref, history_ref, iterates = oracle_vi(mdp, tol, max_iterations, keep_iterates=True)
+    ref = oracle("lab05.value_iteration", mdp, tol, max_iterations)
+    q_ref, history_ref, n_backups = ref["q"], ref["history"], ref["n_backups"]
     same_trace = history.shape == history_ref.shape and np.allclose(history, history_ref,
                                                                      rtol=1e-7, atol=1e-12)
     if not same_trace:
-        mistakes = [
-            ("gauss-seidel", dict(gauss_seidel=True),
-             "its backups are not synchronous: it updates the table in place, state by state, "
-             "so later states see the new values of earlier ones (Gauss-Seidel). Compute the "
-             "whole new table from the previous one, then replace it"),
-            ("no gamma", dict(gamma=1.0), "it forgets gamma in the backup"),
-        ]
-        for _, keywords, message in mistakes:
-            _, history_bad = oracle_vi(mdp, tol, max_iterations, **keywords)
+        for history_bad, message in ref["mistakes"]:
             if history.shape == history_bad.shape and np.allclose(history, history_bad, rtol=1e-7,
                                                                    atol=1e-12):
                 fail(f"{describe} is wrong: {message}")
-        norms = np.array([np.abs(it).max() for it in iterates])
+        norms = ref["norms"]
         if history.shape[0] >= 2 and np.allclose(history[:2], norms[:2], rtol=1e-7):
             fail(f"{describe}: history[1] = {history[1]:.6g} is ||Q_2||, the size of the table; "
                  "history must hold the change of each backup, ||Q_{n+1} - Q_n|| (max norm)")
@@ -964,11 +725,12 @@ def run_value_iteration(value_iteration: Callable, mdp: TabularMDP, tol: float,
         fail(f"{describe} ran {history.shape[0]} backups, expected {history_ref.shape[0]}: stop "
              "after the first backup whose change is below tol, or after max_iterations backups")
     if not np.allclose(q, q_ref, rtol=1e-9, atol=1e-12):
-        if len(iterates) >= 2 and np.allclose(q, iterates[-2], rtol=1e-9, atol=1e-12):
-            fail(f"{describe} returned Q_{len(iterates) - 1}, the table before the last backup; "
-                 f"return the last iterate Q_{len(iterates)}")
+        before = ref["before_last"]
+        if before is not None and np.allclose(q, before, rtol=1e-9, atol=1e-12):
+            fail(f"{describe} returned Q_{n_backups - 1}, the table before the last backup; "
+                 f"return the last iterate Q_{n_backups}")
         expect_close(q, q_ref, f"{describe}: q", f"q should be the last iterate Q_n, n = "
-                     f"{len(iterates)}", atol=1e-12, rtol=1e-9)
+                     f"{n_backups}", atol=1e-12, rtol=1e-9)
     return q, history
 
 
@@ -1006,7 +768,7 @@ def check_value_iteration(value_iteration: Callable, *, seed: int = 0) -> int:
     lake = frozen_lake("4x4", gamma=0.99)
     describe = f"value_iteration({label(lake)}, tol=1e-10)"
     q, _ = run_value_iteration(value_iteration, lake, 1e-10, 10_000)
-    actions = oracle_greedy(q).argmax(axis=1)
+    actions = np.argmax(q, axis=1)
     rate = sampled_success(lake, actions, n_episodes=10_000, max_steps=100, seed=seed)
     if rate < 0.72:
         fail(f"{describe}: the greedy policy of your q reaches the goal in {rate:.3f} of 10 000 "
@@ -1044,11 +806,6 @@ def pi_result(result, describe: str, mdp: TabularMDP, max_iterations: int):
     return pi, q, history
 
 
-def exact_values(mdp: TabularMDP, pi: np.ndarray) -> np.ndarray:
-    """``V^pi`` from the state-action solve."""
-    return np.einsum("sa,sa->s", pi, oracle_q_pi(mdp, pi))
-
-
 def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | None,
                          max_iterations: int, tol: float = 1e-10):
     """Call ``policy_iteration``; check the result is optimal and the history is sound."""
@@ -1056,30 +813,28 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
                 f"max_iterations={max_iterations})")
     pi, q, history = pi_result(call(policy_iteration, mdp, k, tol, max_iterations,
                                     describe=describe), describe, mdp, max_iterations)
+    q_star, pi_star, vi_iterates = oracle("lab05.policy_iteration", mdp, tol, max_iterations, k)
     first = history[0][0]
     if not np.array_equal(first, deterministic(np.zeros(mdp.n_states, dtype=np.int64),
                                                mdp.n_actions)):
         fail(f"{describe}: history[0] should hold pi_0 = greedy(zeros), action 0 in every state, "
              f"got actions {first.argmax(axis=1).tolist()}")
     if k == 1:
-        _, _, vi_iterates = oracle_vi(mdp, tol, max_iterations, keep_iterates=True)
         for i, (pi_i, q_i) in enumerate(history[: len(vi_iterates)]):
             if np.allclose(q_i, vi_iterates[i], rtol=1e-9, atol=1e-11):
                 continue
-            if np.allclose(q_i, oracle_q_pi(mdp, pi_i), rtol=1e-9, atol=1e-9):
+            if np.allclose(q_i, evaluate_policy(mdp, pi_i)[1], rtol=1e-9, atol=1e-9):
                 fail(f"{describe}: history[{i}][1] is the exact Q^pi_{i}; with k given, evaluate "
                      "with k backups (evaluate_iterative), not exactly. With k=1 policy "
                      "iteration is value iteration")
-            if np.allclose(q_i, oracle_backup_pi(mdp, np.zeros_like(q_i), pi_i), rtol=1e-9):
+            if np.allclose(q_i, mdp.expected_reward(), rtol=1e-9):  # one backup of zeros
                 fail(f"{describe}: history[{i}][1] is one backup from zeros; start each "
                      "evaluation from the previous estimate, evaluate_iterative(mdp, pi, k, q0=q)")
             fail(f"{describe}: history[{i}][1] should equal value iteration's Q_{i + 1} (with "
                  "k=1 each evaluation is one backup of B^pi_i = B from the previous estimate)")
-    q_star = oracle_q_star(mdp)
-    pi_star = oracle_greedy(q_star)
     v_star = q_star.max(axis=1)
     if k is None:
-        q_pis = [oracle_q_pi(mdp, pi_i) for pi_i, _ in history]
+        q_pis = [evaluate_policy(mdp, pi_i)[1] for pi_i, _ in history]
         for i, (_, q_i) in enumerate(history):
             expect_close(q_i, q_pis[i], f"{describe}: history[{i}][1]",
                          "with k=None each q_i must be Q^{pi_i} from evaluate_exact", atol=1e-7,
@@ -1095,7 +850,8 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
                      f"{values[i - 1][s]:.6g}. Each new policy must be greedy w.r.t. the Q of "
                      "the one before")
     last_pi, last_q = history[-1]
-    if len(history) < max_iterations and not np.array_equal(oracle_greedy(last_q), last_pi):
+    picked = last_q[np.arange(mdp.n_states), last_pi.argmax(axis=1)]
+    if len(history) < max_iterations and (picked < last_q.max(axis=1) - GREEDY_ATOL).any():
         fail(f"{describe} stopped after {len(history)} evaluation(s) although the improved policy "
              "greedy(q) still differs from the policy just evaluated. Stop only when the "
              "improved policy equals the one evaluated")
@@ -1107,7 +863,7 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
                  f"still changed q by {change:.3g} >= tol. With k backups per evaluation the "
                  "policy can stop changing long before q converges: stop only when the policy "
                  "is stable and q changed by less than tol")
-    v_pi = exact_values(mdp, pi)
+    v_pi = evaluate_policy(mdp, pi)[0]
     if not np.array_equal(pi, pi_star) and (v_pi < v_star - 1e-7).any():
         s = int(np.flatnonzero(v_pi < v_star - 1e-7)[0])
         fail(f"{describe} returned a policy that is not optimal: V^pi(s={s}) = {v_pi[s]:.6g} < "
