@@ -57,13 +57,26 @@ def mutate(source: str, edits) -> str:
 
 
 def mutant_namespace(lab: str, mutant) -> dict:
-    """The reference module's namespace with one solution cell replaced by the mutant's."""
+    """A notebook's namespace with one answer cell replaced by the mutant's (or alternative's).
+
+    Every answer cell is run again into one namespace, in notebook order, as a student's
+    kernel holds them: so a later exercise that calls the edited function calls the edited
+    version, as it would in the notebook (the reference module's own functions would call the
+    reference's).
+    """
     import importlib
 
     module = importlib.import_module(f"rlcourse.reference.{lab}")
     namespace = dict(vars(module))
-    source = cell_source(cells_by_grade_id(solution_path(lab))[mutant.cell])
-    exec(compile(mutate(source, mutant.edits), f"<mutant {mutant.name}>", "exec"), namespace)
+    cells = cells_by_grade_id(solution_path(lab))
+    assert mutant.cell in cells, f"{mutant.name}: no cell {mutant.cell!r}"
+    for grade_id, cell in cells.items():
+        if not cell["metadata"]["nbgrader"].get("solution") or cell["cell_type"] != "code":
+            continue
+        source = cell_source(cell)
+        if grade_id == mutant.cell:
+            source = mutate(source, mutant.edits)
+        exec(compile(source, f"<{mutant.name}: {grade_id}>", "exec"), namespace)
     return namespace
 
 

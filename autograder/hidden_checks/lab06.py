@@ -39,8 +39,9 @@ from rlcourse.checks.oracles import oracle_def
 def update_oracle(q, obs, action, reward, next_obs, next_action, terminated, alpha, gamma,
                   sarsa):
     """The lecture's one-step update, from scratch: the TD error and the new ``q[obs,
-    action]``; and the TD errors of two mistakes, bootstrapping from the max (Q-learning's
-    target in SARSA) and bootstrapping through ``terminated``."""
+    action]``; and the TD errors of three mistakes: bootstrapping from the max (Q-learning's
+    target in SARSA), from the current action's ``Q(s', a)`` instead of the next one's, and
+    through ``terminated``."""
     if sarsa:
         bootstrap = q[next_obs, next_action]
     else:
@@ -49,6 +50,7 @@ def update_oracle(q, obs, action, reward, next_obs, next_action, terminated, alp
     td_error = reward - q[obs, action] if terminated else through
     return {"td_error": float(td_error), "value": float(q[obs, action] + alpha * td_error),
             "max_error": float(reward + gamma * max(q[next_obs]) - q[obs, action]),
+            "current_error": float(reward + gamma * q[next_obs, action] - q[obs, action]),
             "through_error": float(through)}
 
 

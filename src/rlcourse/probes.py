@@ -148,6 +148,22 @@ class CountingQuadratic(Portable):
         return -float(np.sum((theta - self.center) ** 2))
 
 
+class RecordingQuadratic(CountingQuadratic):
+    """:class:`CountingQuadratic` that also keeps every ``theta`` it was called with, in order,
+    so a check can replay a search iteration by iteration."""
+
+    sync = ("calls", "seen")
+
+    def __init__(self, center: np.ndarray):
+        super().__init__(center)
+        self.seen: list = []
+
+    def __call__(self, theta) -> float:
+        value = super().__call__(theta)
+        self.seen.append(np.asarray(theta, dtype=np.float64).copy())
+        return value
+
+
 class CartPoleReturn(Portable):
     """The return of the linear policy ``a = [obs . w + b > 0]`` on one CartPole-v1 episode."""
 
@@ -497,8 +513,8 @@ class HashPolicy(Portable):
 # notebook the probe runs right there; under the grader it is rebuilt in the student's kernel,
 # beside the student's functions, and only its answer (plain data) travels back. Use one
 # where a check needs what a single call over the bridge cannot show: what a function changed
-# in place, thousands of draws from one Generator, or the order of calls across an env and a
-# policy.
+# in place, thousands of draws from one Generator, the order of calls across an env and a
+# policy, or what a training loop passed to its parts.
 
 
 class Mutates(Portable):
@@ -517,6 +533,31 @@ class Mutates(Portable):
     def run(self) -> tuple:
         """``(fn(*args), args)``."""
         return self.fn(*self.args), self.args
+
+
+class Aliases(Portable):
+    """``fn(*args)``, answered with which arguments the answer shares memory with, and the
+    arguments as the call left them.
+
+    Over the bridge the answer and the arguments are copies, so whether a function handed back
+    its input itself (``return q0`` where the contract asks for a new array), or wrote into it,
+    can only be seen where it runs.
+    """
+
+    def __init__(self, fn: Callable, args: tuple):
+        self.fn, self.args = fn, tuple(args)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args}
+
+    def run(self) -> tuple:
+        """``(fn(*args), [indexes of the array arguments it shares memory with], the array
+        arguments after the call (None for the others))``."""
+        answer = self.fn(*self.args)
+        arrays = [a if isinstance(a, np.ndarray) else None for a in self.args]
+        shared = [i for i, a in enumerate(arrays) if a is not None
+                  and isinstance(answer, np.ndarray) and np.shares_memory(answer, a)]
+        return answer, shared, arrays
 
 
 class Draws(Portable):
@@ -569,6 +610,105 @@ class RngUse(Portable):
         finally:
             np.random.set_state(saved)
         return first, second, self._draws(np.random.default_rng(self.seed + 1))
+
+
+def _snapshot(value, depth: int = 0):
+    """What a watched call was given or gave, as it was at that moment, in a form that crosses
+    the bridge: arrays and tensors copied, a torch module deep-copied (it goes back as a handle
+    the grader can evaluate), the library's own records as they are, plain containers item by
+    item; anything else by its type name only."""
+    import copy
+
+    if value is None or isinstance(value, (bool, int, float, str, np.generic)):
+        return value
+    if isinstance(value, np.ndarray):
+        return value.copy()
+    if isinstance(value, Portable):
+        return copy.deepcopy(value)
+    if _is_torch(value):
+        import torch
+
+        if isinstance(value, torch.Tensor):
+            return value.detach().clone()
+        if isinstance(value, torch.nn.Module):
+            return copy.deepcopy(value)
+    if isinstance(value, (list, tuple)) and depth < 2:
+        return [_snapshot(v, depth + 1) for v in value]
+    if isinstance(value, dict) and depth < 2 and all(isinstance(k, str) for k in value):
+        return {k: _snapshot(v, depth + 1) for k, v in value.items()}
+    return f"<{type(value).__name__}>"
+
+
+class Spied(Portable):
+    """``fn(*args, **kwargs)`` with the helpers it calls watched: the structure of a loop.
+
+    A training loop is built from parts (collect a batch, compute advantages, fit a value
+    function, take a step). While ``fn`` runs, each global function named in ``watch`` (looked
+    up where ``fn`` was defined: the student's notebook) is replaced by a wrapper that records
+    its first ``limit`` calls: the arguments bound to the helper's own parameter names
+    (defaults filled in), and the answer, each as :func:`_snapshot` takes it; a torch module
+    among the arguments is recorded again after the call (``"after"``), as the call left it.
+    The globals are put back when ``fn`` returns or raises.
+
+    Answers ``{"result": fn's answer, "calls": [{"name", "arguments", "result", "after"}, ...]
+    in the order they happened, "counts": {name: how many calls in all}}``. A check replays
+    one iteration from this against the definitions.
+    """
+
+    def __init__(self, fn: Callable, args: tuple, kwargs: dict, watch: tuple, limit: int = 1):
+        self.fn, self.args, self.kwargs = fn, tuple(args), dict(kwargs)
+        self.watch, self.limit = tuple(str(w) for w in watch), int(limit)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args, "kwargs": self.kwargs, "watch": self.watch,
+                "limit": self.limit}
+
+    def run(self) -> dict:
+        import functools
+        import inspect
+
+        namespace = getattr(self.fn, "__globals__", {})
+        calls: list = []
+        counts = {name: 0 for name in self.watch}
+        saved = {name: namespace[name] for name in self.watch if callable(namespace.get(name))}
+
+        def watched(name: str, original: Callable) -> Callable:
+            try:
+                signature = inspect.signature(original)
+            except (TypeError, ValueError):
+                signature = None
+
+            @functools.wraps(original)
+            def wrapper(*args, **kwargs):
+                counts[name] += 1
+                if counts[name] > self.limit:
+                    return original(*args, **kwargs)
+                try:
+                    binding = signature.bind(*args, **kwargs) if signature else None
+                except TypeError:
+                    binding = None
+                if binding is not None:
+                    binding.apply_defaults()
+                bound = binding.arguments if binding is not None else None
+                if bound is None:
+                    bound = {**{f"arg{i}": a for i, a in enumerate(args)}, **kwargs}
+                record = {"name": name, "arguments": {k: _snapshot(v) for k, v in bound.items()}}
+                result = original(*args, **kwargs)
+                record["result"] = _snapshot(result)
+                record["after"] = {k: _snapshot(v) for k, v in bound.items()
+                                   if _is_torch(v) and callable(v)}
+                calls.append(record)
+                return result
+
+            return wrapper
+
+        try:
+            for name, original in saved.items():
+                namespace[name] = watched(name, original)
+            result = self.fn(*self.args, **self.kwargs)
+        finally:
+            namespace.update(saved)
+        return {"result": result, "calls": calls, "counts": counts}
 
 
 # ---------------------------------------------------------------------------------------------

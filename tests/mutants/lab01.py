@@ -26,6 +26,18 @@ MUTANTS = [
           "terminated_flags.append(bool(terminated or truncated))\n        truncated_flags.append(False)"),),
         "never set it for a time limit", "check_rollout"),
     Mutant(
+        "marks the last allowed step truncated even when the pole fell on it",
+        "rollout",
+        (("truncated = (truncated or t == max_steps - 1) and not terminated",
+          "truncated = truncated or t == max_steps - 1"),),
+        "marked both terminated and truncated", "check_rollout"),
+    Mutant(
+        "copies the env's truncated where its time limit and a termination coincide",
+        "rollout",
+        (("truncated = (truncated or t == max_steps - 1) and not terminated",
+          "truncated = truncated or (t == max_steps - 1 and not terminated)"),),
+        "marked both terminated and truncated", "check_rollout"),
+    Mutant(
         "resets without the seed",
         "rollout",
         (("obs, _ = env.reset(seed=seed)", "obs, _ = env.reset()"),),
@@ -46,6 +58,16 @@ MUTANTS = [
         "estimate_return",
         (("returns.std(ddof=1) / np.sqrt(n_episodes)", "returns.std(ddof=1)"),),
         "std / sqrt(n_episodes)", "check_estimate_return"),
+    Mutant(
+        "standard error with ddof=0",
+        "estimate_return",
+        (("returns.std(ddof=1) / np.sqrt(n_episodes)", "returns.std() / np.sqrt(n_episodes)"),),
+        "it divides by n, not n - 1", "check_estimate_return"),
+    Mutant(
+        "standard error from the population std without sqrt(n)",
+        "estimate_return",
+        (("returns.std(ddof=1) / np.sqrt(n_episodes)", "returns.std()"),),
+        "the standard deviation (with ddof=0)", "check_estimate_return"),
     Mutant(
         "runs every episode with the same seed",
         "estimate_return",
@@ -114,6 +136,18 @@ MUTANTS = [
         "cem",
         (("std = thetas[elite].std(axis=0) + extra_std", "std = std + extra_std"),),
         "std never changed", "check_cem"),
+    Mutant(
+        "ignores extra_std",
+        "cem",
+        (("std = thetas[elite].std(axis=0) + extra_std", "std = thetas[elite].std(axis=0)"),),
+        "extra_std = 0.3 is added", "check_cem"),
+    Mutant(
+        "re-creates the generator every iteration (the same noise each time)",
+        "cem",
+        (("        thetas = mean + std * rng.standard_normal(",
+          "        rng = np.random.default_rng(seed)\n"
+          "        thetas = mean + std * rng.standard_normal("),),
+        "the generator is created again each iteration", "check_cem"),
     Mutant(
         "refits the mean to the whole population",
         "cem",

@@ -153,6 +153,17 @@ MUTANTS = [
     Mutant("timesteps not reset at episode ends", "collect_batch",
            (("            t, episode_return = 0, 0.0\n", "            episode_return = 0.0\n            t += 1\n"),),
            "restarts at 0 with each new one", "check_collect_batch"),
+    Mutant("marks the batch's last step cut even when the episode terminated there",
+           "collect_batch",
+           (("cut = i == n_steps - 1 and not (terminated or truncated)",
+             "cut = i == n_steps - 1"),),
+           "batch.truncated[", "check_collect_batch"),
+    Mutant("leaves a terminated last step out of episode_returns",
+           "collect_batch",
+           (("        if terminated or truncated:\n            episode_returns.append(",
+             "        if (terminated or truncated) and i < n_steps - 1:\n"
+             "            episode_returns.append("),),
+           "batch.episode_returns", "check_collect_batch"),
     # (g) the algorithm
     Mutant("policy ascends the loss (update with the wrong sign)", "vpg",
            (("loss = pg_loss(logp,", "loss = -pg_loss(logp,"),),
@@ -163,6 +174,24 @@ MUTANTS = [
     Mutant("history counts iterations, not environment steps", "vpg",
            (('for key, item in (("steps", steps),', 'for key, item in (("steps", iteration),'),),
            "it should count environment steps", "check_vpg"),
+    # Loop mistakes a return threshold lets through: caught by replaying the first iteration
+    # from what vpg passed its parts (rlcourse.probes.Spied).
+    Mutant("bootstraps through terminations (terminated not passed to gae)", "vpg",
+           (("next_values, batch.terminated,", "next_values, np.zeros_like(batch.terminated),"),),
+           "bootstraps through terminations", "check_vpg"),
+    Mutant("treats truncation as termination in the loop", "vpg",
+           (("next_values, batch.terminated,", "next_values, batch.terminated | batch.truncated,"),),
+           "treats truncation as termination", "check_vpg"),
+    Mutant("fits V to the advantages instead of the returns", "vpg",
+           (("torch.as_tensor(advantages + values, dtype=torch.float32)",
+             "torch.as_tensor(advantages, dtype=torch.float32)"),),
+           "fits the value function to the advantages", "check_vpg"),
+    Mutant("ignores gamma in the loop", "vpg",
+           (("batch.truncated, gamma, lam)", "batch.truncated, 1.0, lam)"),),
+           "It ignores gamma", "check_vpg"),
+    Mutant("uses V(s_t) where V(s_t+1) belongs", "vpg",
+           (("next_values = value(next_obs)", "next_values = value(obs)"),),
+           "uses V(s_t) where V(s_t+1) belongs", "check_vpg"),
 ]
 
 # Graded cell -> answer cells of other exercises its checks run. tests/test_grading.py packs

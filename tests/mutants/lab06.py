@@ -57,6 +57,12 @@ MUTANTS = [
           "td_target = reward + gamma * (1.0 - float(terminated)) * np.max(q[next_obs])"),),
         "that is Q-learning", "check_updates"),
     Mutant(
+        "SARSA bootstraps from the action just taken, not the next one",
+        "updates",
+        (("td_target = reward + gamma * (1.0 - float(terminated)) * q[next_obs, next_action]",
+          "td_target = reward + gamma * (1.0 - float(terminated)) * q[next_obs, action]"),),
+        "with the action just taken", "check_updates"),
+    Mutant(
         "Q-learning replaces Q(s, a) by the target, ignoring alpha",
         "updates",
         (("    td_error = td_target - q[obs, action]\n    q[obs, action] += alpha * td_error\n"
@@ -101,6 +107,14 @@ MUTANTS = [
         "q_learning",
         (("        else:\n            obs = next_obs\n", "\n"),),
         "continue from next_obs", "check_q_learning"),
+    Mutant(
+        "Q-learning bootstraps from the behaviour's next action (that is SARSA)",
+        "q_learning",
+        (("        q_learning_update(q, obs, action, reward, next_obs, terminated, alpha, gamma)\n",
+          "        next_action = behaviour(q[next_obs], rng)\n"
+          "        sarsa_update(q, obs, action, reward, next_obs, next_action, terminated, alpha,"
+          " gamma)\n"),),
+        "that is SARSA", "check_q_learning"),
     # (d) SARSA loop
     Mutant(
         "SARSA treats truncation as termination (no bootstrap on truncated)",

@@ -18,8 +18,10 @@ from rlcourse.checks import call, fail, gradient, register
 from rlcourse.checks.toolkit import (
     Z_TOL,
     as_tensor,
+    close,
     finite_differences,
     first_mismatch,
+    fmt,
     frequencies_match,
 )
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
@@ -30,6 +32,7 @@ from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's 
     CountingQuadratic,
     LinearFeedbackPolicy,
     RecordingPolicy,
+    RecordingQuadratic,
     RecordSeeds,
     TablePolicy,
     balancing_policy,
@@ -221,6 +224,33 @@ def check_rollout(rollout: Callable, *, seed: int = 0) -> int:
         )
     n += 1
 
+    # The corners: the pole falls on the very step max_steps allows, or on the step the env's
+    # own time limit ends; and an episode of one step. A termination stays a termination.
+    fall = traj["rewards"].shape[0]
+    for max_steps, kwargs, where in ((fall, {}, f"max_steps={fall}"),
+                                     (200, {"max_episode_steps": fall},
+                                      f"max_episode_steps={fall}")):
+        corner = run_rollout(rollout, "CartPole-v1", push_right_policy, "push_right_policy",
+                             max_steps, s, env_kwargs=kwargs)
+        if corner["rewards"].shape[0] != fall or not corner["terminated"][-1] \
+                or corner["truncated"][-1]:
+            fail(
+                f"rollout(CartPole-v1, push_right_policy, {where}, seed={s}): the pole falls at "
+                f"step {fall}, the last one the limit allows, so the episode has {fall} steps "
+                f"and ends terminated (terminated[-1] True, truncated[-1] False); got "
+                f"{corner['rewards'].shape[0]} steps, terminated[-1]="
+                f"{bool(corner['terminated'][-1])}, truncated[-1]="
+                f"{bool(corner['truncated'][-1])}"
+            )
+    one = run_rollout(rollout, "CartPole-v1", balancing_policy, "balancing_policy", 1, s)
+    if one["rewards"].shape[0] != 1 or not one["truncated"][-1]:
+        fail(
+            f"rollout(CartPole-v1, balancing_policy, max_steps=1, seed={s}) should take one step "
+            f"and mark it truncated, got {one['rewards'].shape[0]} steps and truncated[-1]="
+            f"{bool(one['truncated'][-1])}"
+        )
+    n += 3
+
     # Cut off by the env's own time limit.
     traj = run_rollout(rollout, "CartPole-v1", balancing_policy, "balancing_policy", 100, s,
                        env_kwargs={"max_episode_steps": 20})
@@ -286,6 +316,20 @@ def exact_finite_horizon_return(env_id: str, policy_table: np.ndarray, horizon: 
     return float(mdp.initial @ value)
 
 
+def steps_until_end(env_id: str, policy: Callable, seed: int, max_steps: int) -> int:
+    """How many steps an episode of a deterministic ``policy`` lasts from ``reset(seed)``."""
+    env = make_env(env_id)
+    try:
+        obs, _ = env.reset(seed=seed)
+        for t in range(1, max_steps + 1):
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
+            if terminated or truncated:
+                return t
+    finally:
+        env.close()
+    return max_steps
+
+
 def estimate_pair(result, describe: str) -> tuple[float, float]:
     """``estimate_return``'s answer as ``(mean, stderr)`` floats; fail naming what is off."""
     try:
@@ -328,6 +372,42 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
         )
     if not math.isclose(stderr, 0.0, abs_tol=1e-9):
         fail(f"{describe} returned stderr={stderr:g}; all 5 returns are equal, so it should be 0")
+    n += 1
+
+    # Three episodes whose returns are known exactly (the pole falls after a set number of
+    # steps for each seed): at n = 3 the sample standard deviation's n - 1 is a factor of
+    # 1.22, which a large-n case cannot see.
+    # (The first base seed whose three returns are not all equal.)
+    base = next(b for b in range(s, s + 100) if len({steps_until_end(
+        "CartPole-v1", push_right_policy, b + i, 200) for i in range(3)}) > 1)
+    returns = np.array([float(steps_until_end("CartPole-v1", push_right_policy, base + i, 200))
+                        for i in range(3)])
+    env = make_env("CartPole-v1")
+    describe = f"estimate_return(CartPole-v1, push_right_policy, n_episodes=3, max_steps=200, " \
+               f"seed={base})"
+    try:
+        mean, stderr = estimate_pair(
+            call(estimate_return, env, push_right_policy, 3, 200, base, describe=describe),
+            describe)
+    finally:
+        env.close()
+    want = float(returns.std(ddof=1) / math.sqrt(3))
+    if not math.isclose(mean, returns.mean(), abs_tol=1e-9):
+        fail(f"{describe} returned mean={mean:g}; the three episodes return {fmt(returns)}, "
+             f"whose mean is {returns.mean():g}")
+    if not math.isclose(stderr, want, rel_tol=1e-6, abs_tol=1e-12):
+        mistakes = [
+            (returns.std(ddof=0) / math.sqrt(3), "it divides by n, not n - 1: the sample standard "
+             "deviation of the returns uses ddof=1 (np.std(returns, ddof=1))"),
+            (returns.std(ddof=1), "that is the standard deviation of the returns; the standard "
+             "error of their mean divides it by sqrt(n): std / sqrt(n_episodes)"),
+            (returns.std(ddof=0), "that is the standard deviation (with ddof=0) of the returns; "
+             "the standard error of the mean is np.std(returns, ddof=1) / sqrt(n)"),
+        ]
+        why = next((m for v, m in mistakes if math.isclose(stderr, v, rel_tol=1e-6)),
+                   "it should be np.std(returns, ddof=1) / sqrt(n)")
+        fail(f"{describe} returned stderr={stderr:.6g}, expected {want:.6g} for the returns "
+             f"{fmt(returns)}: {why}")
     n += 1
 
     # Stochastic returns against the exact eta(pi) of the tabular model.
@@ -613,12 +693,45 @@ def run_cem_on_quadratic(cem: Callable, center: np.ndarray, seed: int, n_iterati
              f"{std.round(4)}")
 
 
+def check_cem_iterations(cem: Callable, center: np.ndarray, seed: int) -> None:
+    """Replay two iterations from the samples the objective saw: fresh noise each iteration,
+    and ``extra_std`` added to the refitted standard deviation."""
+    dim, population, n_elite, extra_std = center.shape[0], 40, 10, 0.3
+    objective = RecordingQuadratic(center)
+    describe = (f"cross_entropy_method(f, theta_dim={dim}, n_iterations=2, population=40, "
+                f"elite_frac=0.25, init_std=1.5, extra_std={extra_std}, seed={seed})")
+    result = call(cem, objective, dim, n_iterations=2, population=population, elite_frac=0.25,
+                  init_std=1.5, extra_std=extra_std, seed=seed, describe=describe)
+    _, std, _ = cem_fields(result, describe, dim)
+    seen = np.asarray(objective.seen, dtype=np.float64).reshape(-1, dim)
+    if seen.shape[0] != 2 * population:
+        fail(f"{describe} evaluated {seen.shape[0]} samples; it should evaluate {population} "
+             "per iteration")
+    first, second = seen[:population], seen[population:]
+    # The same standard normals reused: each coordinate of the second population is an affine
+    # function of the first, correlation exactly 1.
+    same = [abs(np.corrcoef(first[:, j], second[:, j])[0, 1]) > 1 - 1e-9 for j in range(dim)]
+    if all(same):
+        fail(f"{describe}: the second iteration drew the same standard normals as the first "
+             "(only shifted and scaled): the generator is created again each iteration. Create "
+             "rng = np.random.default_rng(seed) once, before the loop, and keep drawing from it")
+    scores = -np.sum((second - center) ** 2, axis=1)
+    elite = second[np.argsort(scores, kind="stable")[-n_elite:]]
+    for ddof in (0, 1):
+        if close(std, elite.std(axis=0, ddof=ddof), atol=1e-9, rtol=1e-9):
+            fail(f"{describe} returned std = {fmt(std)}, the spread of the last elite alone: "
+                 f"extra_std = {extra_std} is added to the refitted standard deviation every "
+                 "iteration, std = elite.std(axis=0) + extra_std")
+
+
 @register("lab01.cem")
 def check_cem(cross_entropy_method: Callable, *, seed: int = 0) -> int:
     """cross_entropy_method(objective, theta_dim, ...) -> CEMResult."""
     rng = np.random.default_rng(seed)
     n = 0
     run_cem_on_quadratic(cross_entropy_method, rng.uniform(-2, 2, size=3), seed)
+    n += 1
+    check_cem_iterations(cross_entropy_method, rng.uniform(-2, 2, size=3), seed)
     n += 1
 
     # Reproducible under a seed; a different seed draws different samples.

@@ -119,7 +119,9 @@ def check_points(f: GaussianObjective, describe: str, n_samples: int, mean: np.n
         fail(f"{describe} evaluated f at one sample only ({f.n_points} evaluations of the same "
              f"point): you are reusing one sample for all {n_samples} terms. Draw n_samples "
              f"independent points, {sampler}")
-    if f.n_distinct < n_samples:
+    # Samples drawn in float32 repeat by chance (about 6 in 30 000 in one dimension), so a few
+    # repeats, up to one in a thousand, are not read as reuse.
+    if f.n_distinct < n_samples - n_samples // 1000:
         fail(f"{describe} evaluated f at {f.n_distinct} distinct points; it should draw "
              f"n_samples = {n_samples} independent samples and evaluate f at each ({sampler})")
     if f.n_distinct > n_samples:
@@ -400,7 +402,9 @@ def run_sf_categorical(sf_gradient_categorical: Callable, rewards: np.ndarray,
         fail(f"{describe}: f saw action {a} in {freq[a]:.1%} of the draws, but softmax(logits) "
              f"gives it {probs[a]:.1%}; draw actions from pi = softmax(logits), for example "
              "rng.choice(k, size=n_samples, p=probs)")
-    if abs(got.sum()) > 1e-8 * max(1.0, np.abs(got).max()):
+    # Scores sum to 0 exactly; an average of 20 000 of them in float32 carries rounding of about
+    # 1e-5, and a score without its softmax term sums to E[f], which is far larger.
+    if abs(got.sum()) > 1e-4 * max(1.0, np.abs(got).max()):
         fail(f"{describe}: the components sum to {got.sum():.3g}, but every score "
              "onehot(a) - softmax(logits) sums to 0 (adding a constant to all logits changes "
              "nothing), so the estimate must too; build it from your categorical_score")

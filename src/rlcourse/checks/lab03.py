@@ -23,6 +23,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, gradient, register
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, as_array, close, diagnose, first_mismatch, is_torch
@@ -36,6 +37,7 @@ from rlcourse.mdp import (
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     HashPolicy,
     RecordSeeds,
+    Spied,
 )
 from rlcourse.sampling import Batch
 
@@ -635,12 +637,148 @@ def check_collect_batch(collect_batch: Callable, *, seed: int = 0) -> int:
     # An episode that ends exactly at the last step is not cut.
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 10},
                       HashPolicy(n_actions=2), 1, 41 + seed)
-    return 2
+    # The pole falls on the batch's very last step: terminated there, and not also cut.
+    fall = steps_to_fall(HashPolicy(n_actions=2), 42 + seed)
+    run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, 42 + seed)
+    return 3
+
+
+def steps_to_fall(policy: HashPolicy, seed: int) -> int:
+    """How many steps the first CartPole episode from ``reset(seed=seed)`` lasts under
+    ``policy`` (a deterministic one), with no time limit in the way."""
+    import gymnasium as gym
+
+    env = gym.make("CartPole-v1")
+    try:
+        obs, _ = env.reset(seed=seed)
+        for t in range(1, 501):
+            obs, _, terminated, truncated, _ = env.step(policy.action(obs))
+            if terminated or truncated:
+                return t
+    finally:
+        env.close()
+    return 500
 
 
 # ---------------------------------------------------------------------------------------------
 # (g) vpg
 # ---------------------------------------------------------------------------------------------
+
+
+# vpg is built from the notebook's parts; the check watches what it passes them (Spied) and
+# replays its first iteration against the definitions, before it looks at the returns.
+VPG_PARTS = ("collect_batch", "gae", "pg_loss", "fit_value")
+
+
+def _argument(record: dict, name: str, position: int):
+    """A watched call's argument by the lab's parameter name, or by position when the
+    student renamed the parameters."""
+    arguments = record["arguments"]
+    if name in arguments:
+        return arguments[name]
+    values = list(arguments.values())
+    return values[position] if position < len(values) else None
+
+
+def _values_of(net, obs: np.ndarray, describe: str) -> np.ndarray:
+    """``net(obs)`` as a flat float64 array (``net``: a snapshot of the student's value net)."""
+    import torch
+
+    x = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(obs.shape[0], -1))
+    out = call(net.forward, x, describe=describe)
+    return np.asarray(out.detach() if is_torch(out) else out, dtype=np.float64).reshape(-1)
+
+
+def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma: float,
+                        lam: float) -> None:
+    """Replay the first iteration of a student's ``vpg`` from what it passed its parts.
+
+    The batch ``collect_batch`` returned must reach ``gae`` as it is (rewards, ``terminated``
+    and ``truncated`` kept apart), with vpg's gamma and lambda; ``values`` and
+    ``next_values`` must be the value network's outputs on ``obs`` and ``next_obs`` (the
+    network as ``fit_value`` received it, or as it left it, for a loop that fits first); and
+    ``fit_value`` must regress on returns, not on the advantages.
+    """
+    counts = answer["counts"]
+    missing = [name for name in VPG_PARTS if not counts.get(name)]
+    if missing:
+        fail(f"{describe} never called {', '.join(missing)}. Build vpg from this notebook's "
+             f"{', '.join(VPG_PARTS)}: the check watches what vpg passes them and replays its "
+             "first iteration")
+    first = {}
+    for record in answer["calls"]:
+        first.setdefault(record["name"], record)
+    batch = first["collect_batch"]["result"]
+    if not isinstance(batch, Batch):
+        fail(f"{describe}: collect_batch returned a {type(batch).__name__}; it returns a Batch")
+    T = len(batch)
+    where = f"{describe}, first iteration: gae(...)"
+    gae_call = first["gae"]
+    rewards = as_array(_argument(gae_call, "rewards", 0), where, (T,), "rewards")
+    if not close(rewards, batch.rewards):
+        fail(f"{where} got rewards that are not the batch's: pass batch.rewards")
+    got_terminated = as_array(_argument(gae_call, "terminated", 3), where, (T,),
+                              "terminated", dtype=bool)
+    got_truncated = as_array(_argument(gae_call, "truncated", 4), where, (T,), "truncated",
+                             dtype=bool)
+    terminated = np.asarray(batch.terminated, dtype=bool)
+    truncated = np.asarray(batch.truncated, dtype=bool)
+    if not np.array_equal(got_terminated, terminated):
+        if np.array_equal(got_terminated, terminated | truncated) and truncated.any():
+            fail(f"{where} treats truncation as termination: it was passed terminated | "
+                 "truncated. A time limit or the end of the batch is not a terminal state: pass "
+                 "batch.terminated, and batch.truncated apart, so that GAE bootstraps there")
+        if not got_terminated.any() and terminated.any():
+            fail(f"{where} bootstraps through terminations: the terminated it was passed is "
+                 f"False everywhere, but {int(terminated.sum())} steps of the batch entered a "
+                 "terminal state. Pass batch.terminated, so that V(s_t+1) is dropped where an "
+                 "episode really ended")
+        fail(f"{where} was passed a terminated that differs from the batch's at step "
+             f"{int(np.flatnonzero(got_terminated != terminated)[0])}: pass batch.terminated")
+    if not np.array_equal(got_truncated, truncated):
+        fail(f"{where} was passed a truncated that differs from the batch's at step "
+             f"{int(np.flatnonzero(got_truncated != truncated)[0])}: pass batch.truncated")
+    for name, position, want in (("gamma", 5, gamma), ("lam", 6, lam)):
+        got = _argument(gae_call, name, position)
+        if not isinstance(got, (int, float, np.floating)) or not math.isclose(got, want):
+            ignored = " It ignores gamma: the advantages must be discounted." \
+                if name == "gamma" and got == 1 else ""
+            fail(f"{where} was passed {name}={got!r}, but vpg was called with {name}={want}: "
+                 f"pass vpg's own {name} on.{ignored}")
+    values = as_array(_argument(gae_call, "values", 1), where, (T,), "values")
+    next_values = as_array(_argument(gae_call, "next_values", 2), where, (T,), "next_values")
+    fit = first["fit_value"]
+    nets = [net for net in (fit["arguments"].get("value"), fit["after"].get("value"))
+            if net is not None and not isinstance(net, str)]
+    if not nets:
+        fail(f"{describe}: fit_value was not given the value network as its first argument, "
+             "value")
+    net = next((n for n in nets
+                if close(values, _values_of(n, batch.obs, describe), atol=1e-5, rtol=1e-4)),
+               None)
+    if net is None:
+        fail(f"{where} was passed values that are not the value network's V(obs): compute "
+             "values = value(batch.obs) with the network vpg fits, before the update")
+    alive = ~terminated  # after a terminal step V(s_t+1) is unused, and may be anything
+    want_next = _values_of(net, batch.next_obs, describe)
+    if not close(next_values[alive], want_next[alive], atol=1e-5, rtol=1e-4):
+        if close(next_values[alive], values[alive], atol=1e-5, rtol=1e-4):
+            fail(f"{where} uses V(s_t) where V(s_t+1) belongs: next_values must be "
+                 "value(batch.next_obs), the value of the state each step led to (at the end "
+                 "of an episode, its final observation)")
+        fail(f"{where} was passed next_values that are not the value network's "
+             "V(batch.next_obs): compute next_values = value(batch.next_obs)")
+    advantages = np.asarray(gae_call["result"], dtype=np.float64).reshape(-1)
+    targets = as_array(_argument(fit, "targets", 3), f"{describe}, first iteration: "
+                       "fit_value(...)", (T,), "targets")
+    if close(targets, advantages, atol=1e-4, rtol=1e-4) and \
+            not close(advantages, advantages + values, atol=1e-4, rtol=1e-4):
+        fail(f"{describe} fits the value function to the advantages instead of the returns: "
+             "fit_value's targets should be advantages + values (the lambda-returns) or the "
+             "rewards-to-go, what V(s) estimates")
+    if close(targets, values, atol=1e-6, rtol=1e-6):
+        fail(f"{describe} fits the value function to its own predictions (targets = values), "
+             "so it never learns: regress on advantages + values, the lambda-returns")
 
 
 def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, seed: int,
@@ -652,9 +790,13 @@ def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, 
     shown = "".join(f", {k}={v}" for k, v in kwargs.items())
     describe = (f"vpg(gym.make({env_id!r}), total_steps={total_steps}, "
                 f"steps_per_batch={steps_per_batch}, seed={seed}{shown}, progress=False)")
-    result = call(vpg, env, total_steps, steps_per_batch=steps_per_batch, seed=seed,
-                  progress=False, describe=describe, **kwargs)
+    spied = Spied(vpg, (env, total_steps), dict(steps_per_batch=steps_per_batch, seed=seed,
+                                                progress=False, **kwargs), VPG_PARTS)
+    answer = call(in_kernel(spied).run, describe=describe)
     env.close()
+    result = answer["result"]
+    check_vpg_iteration(answer, describe, steps_per_batch, kwargs.get("gamma", 0.99),
+                        kwargs.get("lam", 0.95))
     history = getattr(result, "history", None)
     if not isinstance(history, dict):
         fail(f"{describe} returned {type(result).__name__}; return a VPGResult whose history is "

@@ -16,10 +16,12 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from rlcourse.bridge import in_kernel
 from rlcourse.checks import CheckFailure, call, fail, register
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import as_array
 from rlcourse.mdp import TabularMDP, evaluate_policy
+from rlcourse.probes import Aliases
 
 GREEDY_ATOL = 1e-8  # the default tie tolerance of greedy(q, atol)
 
@@ -612,11 +614,12 @@ def run_evaluate_iterative(evaluate_iterative: Callable, mdp: TabularMDP, pi: np
     pi_in = pi.copy()
     q0_in = None if q0 is None else q0.copy()
     args = (mdp, pi_in, k) if q0 is None else (mdp, pi_in, k, q0_in)
-    got = as_array(call(evaluate_iterative, *args, describe=describe), describe,
-                   (mdp.n_states, mdp.n_actions))
+    answer, shared, after = call(in_kernel(Aliases(evaluate_iterative, args)).run,
+                                 describe=describe)
+    got = as_array(answer, describe, (mdp.n_states, mdp.n_actions))
     if q0 is not None:
-        expect_unchanged(q0, q0_in, describe, "q0")
-        if np.shares_memory(got, q0_in):
+        expect_unchanged(q0, np.asarray(after[3]), describe, "q0")
+        if 3 in shared:
             fail(f"{describe} returned an array that shares memory with q0; return a new array "
                  "(np.array(q0) makes a copy)")
     start = np.zeros((mdp.n_states, mdp.n_actions)) if q0 is None else q0
@@ -817,8 +820,12 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
     first = history[0][0]
     if not np.array_equal(first, deterministic(np.zeros(mdp.n_states, dtype=np.int64),
                                                mdp.n_actions)):
-        fail(f"{describe}: history[0] should hold pi_0 = greedy(zeros), action 0 in every state, "
-             f"got actions {first.argmax(axis=1).tolist()}")
+        one_hot = np.isin(first, (0.0, 1.0)).all() and np.allclose(first.sum(axis=1), 1.0)
+        got = (f"actions {first.argmax(axis=1).tolist()}" if one_hot else
+               f"pi_0[s=0] = {np.round(first[0], 4).tolist()}, which is not one-hot"
+               + (" (a uniform policy)" if np.allclose(first, 1.0 / mdp.n_actions) else ""))
+        fail(f"{describe}: history[0] should hold pi_0 = greedy(zeros), the one-hot policy of "
+             f"action 0 in every state (ties go to the lowest index), got {got}")
     if k == 1:
         for i, (pi_i, q_i) in enumerate(history[: len(vi_iterates)]):
             if np.allclose(q_i, vi_iterates[i], rtol=1e-9, atol=1e-11):

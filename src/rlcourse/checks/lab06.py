@@ -25,7 +25,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from rlcourse.bridge import in_kernel
-from rlcourse.checks import call, fail, register
+from rlcourse.checks import CheckFailure, call, fail, register
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, fmt, worst_frequency
 from rlcourse.mdp import evaluate_policy, optimal_q
@@ -284,13 +284,27 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
     if others:
         fail(f"{describe} changed q{list(others[0])}; an update changes q[obs, action] only")
     s, a = case.obs, case.action
-    if sarsa and not case.terminated and math.isclose(
-            td_error, expected["max_error"], abs_tol=1e-9) \
+    if sarsa and not case.terminated \
             and not math.isclose(td_error, expected_error, abs_tol=1e-9):
-        fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from max_a' Q(s', a') "
-             f"= {max(q[case.next_obs]):.6g}: that is Q-learning. SARSA bootstraps from Q(s', a') "
-             f"of the next action a' the policy chose, Q[{case.next_obs}, {case.next_action}] = "
-             f"{q[case.next_obs, case.next_action]:.6g}")
+        # Two ways to miss next_action; where both give this delta, say both.
+        is_max = math.isclose(td_error, expected["max_error"], abs_tol=1e-9)
+        is_current = case.next_action != case.action and math.isclose(
+            td_error, expected["current_error"], abs_tol=1e-9)
+        wanted = (f"SARSA bootstraps from Q(s', a') of the next action a' the policy chose, "
+                  f"Q[{case.next_obs}, {case.next_action}] = "
+                  f"{q[case.next_obs, case.next_action]:.6g}")
+        if is_max and is_current:
+            fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from "
+                 f"Q[{case.next_obs}, {case.action}] = {q[case.next_obs, case.action]:.6g}: "
+                 "either the max over next actions (that is Q-learning) or Q(s', a) with the "
+                 f"action just taken. {wanted}")
+        if is_max:
+            fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from max_a' "
+                 f"Q(s', a') = {max(q[case.next_obs]):.6g}: that is Q-learning. {wanted}")
+        if is_current:
+            fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from Q(s', a) = "
+                 f"Q[{case.next_obs}, {case.action}] = {q[case.next_obs, case.action]:.6g}, "
+                 f"with the action just taken. {wanted}")
     if case.terminated and not math.isclose(td_error, expected_error, abs_tol=1e-9):
         if math.isclose(td_error, expected["through_error"], abs_tol=1e-9):
             fail(f"{describe} bootstraps through `terminated`: returned delta = {td_error:.6g}, "
@@ -625,7 +639,8 @@ def check_policy_calls(steps: list[Step], sarsa: bool, describe: str) -> None:
             if step.calls_before[0][2] != step.action:
                 fail(f"{describe}: policy drew {step.calls_before[0][2]} as the first action of "
                      f"an episode but env.step got {step.action}; take the action you drew")
-            if previous is not None and previous.truncated and not previous.calls_after:
+            if previous is not None and previous.truncated and not previous.terminated \
+                    and not previous.calls_after:
                 fail(f"{describe}: step {previous.t} was truncated and policy was not called "
                      "before the reset. SARSA still needs a' = policy(q[next_obs], rng) there: "
                      "a time limit is not an ending, so the target bootstraps from Q(s', a')")
@@ -644,29 +659,42 @@ def check_policy_calls(steps: list[Step], sarsa: bool, describe: str) -> None:
 def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
     """The loop's Q-table must equal the replay of its own transitions under the lecture's rule."""
     fields, steps, episodes, describe = run_loop(loop, case, sarsa)
-    check_policy_calls(steps, sarsa, describe)
     n_states, n_actions = fields["q"].shape
     omega = case.omega
 
     def step_size(n):
         return float(n) ** -omega
 
+    # The replay runs in float64. A float32 table (allowed: "a float table") rounds each update
+    # to about 1e-7 of its size, and over a run that adds up to about 1e-5: compare it to that.
+    rtol, atol = (1e-7, 1e-9) if fields["q"].dtype == np.float64 else (1e-4, 1e-5)
+    try:
+        check_policy_calls(steps, sarsa, describe)
+    except CheckFailure:
+        # Extra behaviour calls in Q-learning: name them if they were SARSA's a'.
+        if not sarsa and np.allclose(fields["q"], replay(steps, n_states, n_actions, case.gamma,
+                                                         step_size, Rule(sarsa=True))[0],
+                                     rtol=rtol, atol=atol):
+            fail(f"{describe} bootstraps from the action behaviour draws in the next state: "
+                 "that is SARSA. Q-learning's target takes max_a' Q(s', a'), whatever the "
+                 "behaviour does next; call behaviour once per step, for the action to take")
+        raise
     shown_wrong = []
 
     def on_call(step: Step, q: np.ndarray) -> None:
         if sarsa or shown_wrong:
             return
         shown = step.calls_before[0][1]
-        if not np.allclose(shown, q[step.obs], rtol=0, atol=1e-9):
+        if not np.allclose(shown, q[step.obs], rtol=0 if rtol < 1e-6 else rtol, atol=atol):
             shown_wrong.append((step, shown, q[step.obs].copy()))
 
     rule = Rule(sarsa=sarsa)
     q, visits = replay(steps, n_states, n_actions, case.gamma, step_size, rule, on_call)
-    matches = np.allclose(fields["q"], q, rtol=1e-7, atol=1e-9)
+    matches = np.allclose(fields["q"], q, rtol=rtol, atol=atol)
     if not matches:
         for mistake, message in _mistakes(sarsa):
             other, _ = replay(steps, n_states, n_actions, case.gamma, step_size, mistake)
-            if np.allclose(fields["q"], other, rtol=1e-7, atol=1e-9):
+            if np.allclose(fields["q"], other, rtol=rtol, atol=atol):
                 fail(f"{describe} {message}")
         if shown_wrong:
             step, shown, expected = shown_wrong[0]
@@ -674,7 +702,7 @@ def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
                  f"behaviour was shown {fmt(shown)} instead of q[{step.obs}] = "
                  f"{fmt(expected)}. After each step continue from next_obs (obs = next_obs), "
                  "and pass q[obs] as it is now")
-        bad = np.argwhere(~np.isclose(fields["q"], q, rtol=1e-7, atol=1e-9))[0]
+        bad = np.argwhere(~np.isclose(fields["q"], q, rtol=rtol, atol=atol))[0]
         s, a = int(bad[0]), int(bad[1])
         first = next(st for st in steps if (st.obs, st.action) == (s, a)) \
             if visits[s, a] else None
