@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from rlcourse.checks import CheckError, check, run_check
+from rlcourse.checks import CheckError, check, checks, run_check
 from rlcourse.reference import lab01_mdps as reference
 from tests.conftest import mutant_namespace
 from tests.mutants.lab01 import MUTANTS
@@ -23,6 +23,52 @@ def test_check_raises_check_error_with_the_message():
         check("lab01.categorical", broken)
     # IPython renders only the message, not the check's internals.
     assert info.value._render_traceback_() == [f"\x1b[31mCheckError\x1b[0m: {info.value}"]
+
+
+def test_a_cell_with_several_checks_reports_every_one(capsys):
+    """``with checks():`` runs every check of the cell, prints each verdict, then fails once."""
+    mutant = next(m for m in MUTANTS if m.name == "samples by argmax")
+    broken = mutant_namespace("lab01_mdps", mutant)["Categorical"]
+
+    def rollout(env, policy, max_steps, seed):
+        raise NotImplementedError()
+
+    with pytest.raises(CheckError, match=r"2 checks failed: lab01.categorical, lab01.rollout"):
+        with checks():
+            check("lab01.categorical", broken)
+            check("lab01.diag_gaussian", reference.DiagGaussian)
+            check("lab01.rollout", rollout)
+    out = capsys.readouterr().out.splitlines()
+    assert out[0].startswith("\u2718 lab01.categorical: ") and "argmax is greedy" in out[0]
+    assert out[1].startswith("\u2714 lab01.diag_gaussian: ")
+    assert out[2].startswith("\u2718 lab01.rollout: ")
+
+
+def test_a_cell_of_checks_that_all_pass_does_not_fail(capsys):
+    with checks():
+        check("lab01.categorical", reference.Categorical)
+    assert capsys.readouterr().out.startswith("\u2714 lab01.categorical: ")
+
+
+def test_in_a_real_kernel_a_failing_cell_shows_every_verdict_and_one_error():
+    import nbformat
+    from nbclient import NotebookClient
+
+    nb = nbformat.v4.new_notebook(cells=[nbformat.v4.new_code_cell(
+        "from rlcourse.checks import check, checks\n"
+        "from rlcourse.reference.lab01_mdps import DiagGaussian\n"
+        "def rollout(env, policy, max_steps, seed):\n"
+        "    raise NotImplementedError()\n"
+        "with checks():\n"
+        "    check('lab01.rollout', rollout)\n"
+        "    check('lab01.diag_gaussian', DiagGaussian)\n")])
+    NotebookClient(nb, timeout=600, kernel_name="python3", allow_errors=True).execute()
+    outputs = nb.cells[0].outputs
+    text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
+    errors = [o for o in outputs if o.output_type == "error"]
+    assert "\u2718 lab01.rollout" in text and "\u2714 lab01.diag_gaussian" in text, text
+    assert len(errors) == 1 and errors[0].ename == "CheckError", outputs
+    assert "1 check failed: lab01.rollout" in errors[0].evalue
 
 
 def test_an_unfinished_exercise_is_told_to_replace_the_stub():

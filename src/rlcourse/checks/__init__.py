@@ -6,7 +6,8 @@ A check is a plain function registered under a name. It takes the student's call
 act on. Checks do no I/O and keep no state, so the same function serves three callers:
 
 * the student's notebook, through :func:`check`, which prints the verdict and raises
-  :class:`CheckError` on failure so nbgrader marks the cell as failed;
+  :class:`CheckError` on failure so nbgrader marks the cell as failed (inside
+  ``with checks():`` every check of the cell runs and the cell fails once, at the end);
 * the grader, which calls :func:`run_check` from its own process;
 * the project's tests, which run every check against the reference for many seeds and
   against a catalogue of known-wrong implementations (``tests/mutants``).
@@ -36,6 +37,7 @@ __all__ = [
     "Verdict",
     "call",
     "check",
+    "checks",
     "fail",
     "gradient",
     "register",
@@ -291,4 +293,31 @@ def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> Non
     if verdict.passed:
         print(f"\u2714 {label}: {verdict.message}")
         return None
+    if _CELLS:
+        print(f"\u2718 {label}: {verdict.message}")
+        _CELLS[-1].append(label)
+        return None
     raise CheckError(f"{label}: {verdict.message}")
+
+
+_CELLS: list[list[str]] = []  # the failures of each open ``with checks():`` block
+
+
+class checks:  # noqa: N801  (used as ``with checks():``, like a function)
+    """``with checks():`` around a graded cell's checks: every one runs and prints its
+    verdict, and the cell fails once, at the end, if any failed.
+
+    Without it the first failing :func:`check` raises and the checks after it never run, so a
+    student would not see that a second function of the same exercise is wrong too.
+    """
+
+    def __enter__(self) -> checks:
+        _CELLS.append([])
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> bool:
+        failed = _CELLS.pop()
+        if exc_type is None and failed:
+            raise CheckError(f"{len(failed)} check{'s' if len(failed) > 1 else ''} failed: "
+                             f"{', '.join(failed)} (the messages are above)")
+        return False

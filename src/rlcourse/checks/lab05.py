@@ -178,8 +178,11 @@ def expect_close(got: np.ndarray, expected: np.ndarray, describe: str, formula: 
             fail(f"{describe} is wrong: {message}")
     error = np.abs(got - expected) - rtol * np.abs(expected)
     index = tuple(int(i) for i in np.unravel_index(int(np.argmax(error)), got.shape))
-    fail(f"{describe}{_where(index)} is {got[index]:.6g}, expected {expected[index]:.6g}. "
-         f"{formula}")
+    gap = abs(float(got[index]) - float(expected[index]))
+    rounding = (f" (they differ by {gap:.1g}, the rounding of float32: compute in float64, as "
+                "the inputs are)" if gap < 1e-6 * max(1.0, abs(float(expected[index]))) else "")
+    fail(f"{describe}{_where(index)} is {got[index]:.6g}, expected {expected[index]:.6g}"
+         f"{rounding}. {formula}")
 
 
 def expect_unchanged(before: np.ndarray, after: np.ndarray, describe: str, name: str) -> None:
