@@ -237,3 +237,59 @@ def test_objects_that_cannot_cross_are_named():
         encode(object())
     with pytest.raises(BridgeError, match="dtype object"):
         encode(np.array([object()]))
+
+
+def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
+    """Spied watches the helpers a function calls from its own namespace: the arguments come
+    back bound to the helper's parameter names, a torch module as a handle the grader can
+    evaluate, and the helpers are put back afterwards, even when the function raises."""
+    import torch
+
+    from rlcourse.bridge import in_kernel
+    from rlcourse.probes import Spied
+
+    # Defined as a notebook defines them: functions whose globals are the kernel's namespace.
+    namespace = {"np": np, "torch": torch, "net": torch.nn.Linear(2, 1)}
+    exec(
+        "def part(x, scale=2.0):\n"
+        "    return x * scale\n"
+        "def fit(model):\n"
+        "    with torch.no_grad():\n"
+        "        model.weight.add_(1.0)\n"
+        "def loop(n):\n"
+        "    out = part(np.arange(n, dtype=np.float64))\n"
+        "    part(out, scale=3.0)\n"
+        "    fit(net)\n"
+        "    return float(out.sum())\n"
+        "def broken(n):\n"
+        "    part(np.zeros(n))\n"
+        "    raise ValueError('inside the loop')\n", namespace)
+    part, fit = namespace["part"], namespace["fit"]
+    bridge = LoopbackBridge(namespace)
+    answer = in_kernel(Spied(bridge.function("loop"), (3,), {}, ("part", "fit"))).run()
+    assert answer["result"] == 6.0 and answer["counts"] == {"part": 2, "fit": 1}
+    first = answer["calls"][0]
+    assert first["name"] == "part" and first["arguments"]["scale"] == 2.0
+    assert np.array_equal(first["arguments"]["x"], [0.0, 1.0, 2.0])
+    fitted = answer["calls"][1]
+    before, after = fitted["arguments"]["model"], fitted["after"]["model"]
+    x = torch.ones(1, 2)
+    assert float(after.forward(x)) == pytest.approx(float(before.forward(x)) + 2.0)
+    assert namespace["part"] is part and namespace["fit"] is fit
+    with pytest.raises(StudentError, match="inside the loop"):
+        in_kernel(Spied(bridge.function("broken"), (2,), {}, ("part",))).run()
+    assert namespace["part"] is part
+
+
+@pytest.mark.parametrize("answer", [
+    None, [], {"calls": "x", "counts": {}}, {"calls": [{"name": "gae"}], "counts": {"gae": 1}},
+    {"calls": [{"name": "collect_batch", "arguments": {}, "after": {}, "result": "<Batch>"}],
+     "counts": dict.fromkeys(("collect_batch", "gae", "pg_loss", "fit_value"), 1)},
+    {"calls": [], "counts": dict.fromkeys(("collect_batch", "gae", "pg_loss", "fit_value"), 1)},
+])
+def test_a_malformed_record_of_a_loop_fails_with_a_message(answer):
+    from rlcourse.checks import CheckFailure
+    from rlcourse.checks.lab03 import check_vpg_iteration
+
+    with pytest.raises(CheckFailure, match="vpg"):
+        check_vpg_iteration(answer, "vpg(...)", 2000, 0.99, 0.95)

@@ -699,15 +699,23 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
     network as ``fit_value`` received it, or as it left it, for a loop that fits first); and
     ``fit_value`` must regress on returns, not on the advantages.
     """
-    counts = answer["counts"]
+    calls = answer.get("calls") if isinstance(answer, dict) else None
+    counts = answer.get("counts") if isinstance(answer, dict) else None
+    if not isinstance(calls, list) or not isinstance(counts, dict) or not all(
+            isinstance(r, dict) and isinstance(r.get("arguments"), dict)
+            and isinstance(r.get("after"), dict) and "result" in r for r in calls):
+        fail(f"{describe}: the record of what vpg passed its parts came back malformed; run the "
+             "notebook from the top in a fresh kernel, and don't redefine rlcourse's helpers")
     missing = [name for name in VPG_PARTS if not counts.get(name)]
     if missing:
         fail(f"{describe} never called {', '.join(missing)}. Build vpg from this notebook's "
              f"{', '.join(VPG_PARTS)}: the check watches what vpg passes them and replays its "
              "first iteration")
     first = {}
-    for record in answer["calls"]:
-        first.setdefault(record["name"], record)
+    for record in calls:
+        first.setdefault(record.get("name"), record)
+    if any(name not in first for name in VPG_PARTS):
+        fail(f"{describe}: the record of what vpg passed its parts came back malformed")
     batch = first["collect_batch"]["result"]
     if not isinstance(batch, Batch):
         fail(f"{describe}: collect_batch returned a {type(batch).__name__}; it returns a Batch")
