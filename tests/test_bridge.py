@@ -274,7 +274,8 @@ def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
     fitted = answer["calls"][1]
     before, after = fitted["arguments"]["model"], fitted["after"]["model"]
     x = torch.ones(1, 2)
-    assert float(after.forward(x)) == pytest.approx(float(before.forward(x)) + 2.0)
+    grown = float(after.forward(x).detach()) - float(before.forward(x).detach())
+    assert grown == pytest.approx(2.0)
     assert namespace["part"] is part and namespace["fit"] is fit
     with pytest.raises(StudentError, match="inside the loop"):
         in_kernel(Spied(bridge.function("broken"), (2,), {}, ("part",))).run()
