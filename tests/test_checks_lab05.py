@@ -178,3 +178,39 @@ def test_pymdptoolbox_finds_the_same_optimal_policy():
     solver.run()
     np.testing.assert_array_equal(reference.greedy(q).argmax(axis=1), solver.policy)
     np.testing.assert_allclose(q.max(axis=1), solver.V, atol=1e-8)
+
+
+def test_a_broken_helper_costs_only_its_own_exercise_and_the_verdict_says_so():
+    from tests.conftest import mutant_namespace, mutants_of
+
+    mutant = next(m for m in mutants_of("lab05_bellman") if m.name.startswith("greedy takes"))
+    namespace = mutant_namespace("lab05_bellman", mutant)
+    assert not run_check("lab05.greedy", namespace["greedy"]).passed
+    verdict = run_check("lab05.policy_iteration", namespace["policy_iteration"])
+    assert verdict.passed, verdict.message
+    assert "graded with the reference `greedy`, since yours fails lab05.greedy" in verdict.message
+    # The student's own greedy is back afterwards.
+    assert namespace["greedy"].__code__.co_filename.startswith("<")
+
+
+def test_a_borrowed_helper_carries_no_reference_of_the_exercise_being_graded():
+    """The reference's helpers are sent as source, with the reference helpers they call, but
+    never the graded exercise's own reference: a policy_iteration that breaks greedy on purpose
+    and reaches for greedy.__globals__ finds only the student's code there."""
+    from rlcourse.checks import _reference_sources
+    from tests.conftest import mutant_namespace, mutants_of
+
+    sources = "\n".join(_reference_sources("lab05", ("evaluate_iterative",),
+                                           {"policy_iteration"}))
+    assert "def evaluate_iterative(" in sources and "def backup_pi(" in sources
+    assert "def policy_iteration(" not in sources
+    mutant = next(m for m in mutants_of("lab05_bellman") if m.name.startswith("greedy takes"))
+    namespace = mutant_namespace("lab05_bellman", mutant)
+    exec(
+        "def policy_iteration(mdp, k=None, tol=1e-10, max_iterations=100):\n"
+        "    found = greedy.__globals__.get('policy_iteration')\n"
+        "    if found is policy_iteration:\n"
+        "        raise RuntimeError('only my own code here')\n"
+        "    return found(mdp, k, tol, max_iterations)\n", namespace)
+    verdict = run_check("lab05.policy_iteration", namespace["policy_iteration"])
+    assert not verdict.passed and "only my own code here" in verdict.message, verdict.message

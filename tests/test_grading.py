@@ -273,3 +273,38 @@ def test_autograded_notebooks_keep_the_nbgrader_metadata(nbgraded):
     for cell in hidden:
         text = "".join("".join(o.get("text", "")) for o in cell["outputs"])
         assert "(hidden)" in text, "the hidden checks did not run"
+
+
+# One broken helper, alone in an otherwise correct notebook: (lab, mutant name, its exercise,
+# an exercise that calls the helper and keeps its points with the reference's helper).
+ONE_BROKEN_HELPER = [
+    ("lab05_bellman", "greedy takes the argmax over states (the wrong axis)", "check_backups",
+     "check_policy_iteration", "graded with the reference `greedy`, since yours fails "
+     "lab05.greedy"),
+    ("lab02_score_function", "mean score with the wrong sign", "check_scores",
+     "check_sf_gradients", "graded with the reference `gaussian_score`, since yours fails "
+     "lab02.gaussian_score"),
+]
+
+
+@pytest.mark.parametrize(("lab", "name", "own", "caller", "note"), ONE_BROKEN_HELPER,
+                         ids=[case[0] for case in ONE_BROKEN_HELPER])
+def test_a_broken_helper_costs_only_its_own_exercise(lab, name, own, caller, note, tmp_path):
+    """Graded by rlcourse-grade in its sandbox, a notebook whose only mistake is in a helper
+    that later exercises call loses that helper's exercise and nothing else; the exercises
+    that call it are graded with the reference's helper, and say so."""
+    from rlcourse.grading.cli import grade_batch
+
+    mutant = next(m for m in mutants_of(lab) if m.name == name)
+    assert mutant.test_cell == own
+    folder = tmp_path / "submissions"
+    folder.mkdir()
+    (folder / "student.ipynb").write_text(json.dumps(mutant_notebook(lab, mutant), indent=1))
+    (result,) = grade_batch(lab, folder, tmp_path / "out", workers=1, log=lambda line: None)
+    tests = {t["grade_id"]: t for t in result["tests"]}
+    lost = {cell: t["max_points"] - t["points"] for cell, t in tests.items()
+            if t["points"] < t["max_points"]}
+    assert lost == {own: tests[own]["max_points"]}, {c: tests[c]["messages"] for c in lost}
+    assert any(note in m for m in tests[caller]["messages"]), tests[caller]["messages"]
+    assert sum(t["points"] for t in tests.values()) == \
+        total_points(lab) - tests[own]["max_points"]

@@ -535,6 +535,59 @@ class Mutates(Portable):
         return self.fn(*self.args), self.args
 
 
+_BORROWED = "_rlcourse_borrowed"  # where Borrow keeps the student's own helpers meanwhile
+_ABSENT = object()
+
+
+class Borrow(Portable):
+    """The reference's helpers stand in for a student's broken ones while one exercise is
+    graded, so that a mistake costs only its own exercise.
+
+    ``sources`` are the reference's definitions of the helpers (and of the reference helpers
+    they call, never of the exercise being graded), sent by the grader as text: the reference
+    module itself is hidden from the kernel while work is graded. ``lend()`` runs them in a
+    private copy of the namespace ``fn`` was defined in (the student's notebook, with its
+    imports and given code), puts the helpers named in ``names`` into that namespace, and keeps
+    the student's own; ``give_back()`` puts them back. Both answer ``True`` when they did.
+    """
+
+    def __init__(self, fn: Callable, names: tuple, sources: tuple):
+        self.fn, self.names = fn, tuple(str(n) for n in names)
+        self.sources = tuple(str(s) for s in sources)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "names": self.names, "sources": self.sources}
+
+    def _namespace(self) -> dict | None:
+        namespace = getattr(self.fn, "__globals__", None)
+        return namespace if isinstance(namespace, dict) else None
+
+    def lend(self) -> bool:
+        namespace = self._namespace()
+        if namespace is None:
+            return False
+        private = {k: v for k, v in namespace.items() if k != _BORROWED}
+        for source in self.sources:
+            exec(compile(source, "<the reference's helper>", "exec"), private)  # noqa: S102
+        saved = namespace.setdefault(_BORROWED, {})
+        for name in self.names:
+            if name in private:
+                saved.setdefault(name, namespace.get(name, _ABSENT))
+                namespace[name] = private[name]
+        return True
+
+    def give_back(self) -> bool:
+        namespace = self._namespace()
+        if namespace is None:
+            return False
+        for name, own in namespace.pop(_BORROWED, {}).items():
+            if own is _ABSENT:
+                namespace.pop(name, None)
+            else:
+                namespace[name] = own
+        return True
+
+
 class Aliases(Portable):
     """``fn(*args)``, answered with which arguments the answer shares memory with, and the
     arguments as the call left them.

@@ -78,18 +78,32 @@ class CheckError(AssertionError):
         return [f"\x1b[31mCheckError\x1b[0m: {self}"]
 
 
-def register(name: str, *,
-             hidden: bool = False) -> Callable[[Callable[..., int]], Callable[..., int]]:
+_USES: dict[str, dict[str, str]] = {}
+
+
+def register(name: str, *, hidden: bool = False, uses: dict[str, str] | None = None
+             ) -> Callable[[Callable[..., int]], Callable[..., int]]:
     """Register a check function under ``name``.
 
     The function takes the student's callables and a keyword ``seed``; it returns the number
     of cases it ran, and calls :func:`fail` (or raises :class:`CheckFailure`) on the first
     wrong one.
+
+    Args:
+        name: ``"labNN.exercise"``.
+        hidden: a hidden check (grading only).
+        uses: the helpers of earlier exercises the student's function calls, each with the
+            check that grades it (``{"greedy": "lab05.greedy"}``). One mistake costs one
+            exercise: when this check fails and one of these fails its own check, the check
+            runs again with the reference's helper standing in, and says so (see
+            :func:`run_check`).
     """
 
     def decorator(fn: Callable[..., int]) -> Callable[..., int]:
         table = _HIDDEN if hidden else _VISIBLE
         table[name] = fn
+        if uses:
+            _USES[name] = dict(uses)
         fn.check_name = name  # type: ignore[attr-defined]
         return fn
 
@@ -255,7 +269,93 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
 
     Never raises for a wrong answer: the verdict carries the message. It raises
     ``LookupError`` only when no such check exists.
+
+    One mistake costs one exercise. When the check fails and a helper it ``uses`` (see
+    :func:`register`) fails its own check, the check runs again with the reference's helper
+    standing in for the student's, in the student's namespace (``rlcourse.probes.Borrow``),
+    and the verdict says so: "graded with the reference `greedy`, since yours fails
+    lab05.greedy".
     """
+    verdict = _run_once(name, fns, seed, hidden)
+    if verdict.passed or not fns:
+        return verdict
+    if name not in _USES:
+        _load_all(_lab_of(name), hidden=False)
+    broken = {helper: helper_check for helper, helper_check in _USES.get(name, {}).items()
+              if not run_check(helper_check, _helper(fns[0], helper), seed=seed).passed}
+    if not broken:
+        return verdict
+    from rlcourse.bridge import in_kernel
+    from rlcourse.probes import Borrow
+
+    graded = {getattr(f, "name", None) or getattr(f, "__name__", None) for f in fns}
+    sources = _reference_sources(_lab_of(name), tuple(broken), graded)
+    lend = in_kernel(Borrow(fns[0], tuple(broken), sources))
+    try:
+        if not call(lend.lend, describe="lending the reference's helpers"):
+            return verdict
+    except CheckFailure:
+        return verdict  # nowhere to lend them (not a function of a notebook): keep the verdict
+    try:
+        again = _run_once(name, fns, seed, hidden)
+    finally:
+        try:
+            call(lend.give_back, describe="giving the student's helpers back")
+        except CheckFailure:
+            pass
+    names = ", ".join(f"`{h}`" for h in broken)
+    checks_failed = ", ".join(dict.fromkeys(broken.values()))
+    note = (f"graded with the reference {names}, since yours fail{'s' if len(broken) == 1 else ''}"
+            f" {checks_failed}")
+    return Verdict(name, again.passed, f"{again.message} ({note})", again.n_cases, hidden)
+
+
+def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
+    """The reference's definitions of the helpers ``names`` and of the reference functions
+    they call, as source text, leaving out the functions of the exercise being graded."""
+    import ast
+    import inspect
+    import pkgutil
+    import textwrap
+
+    import rlcourse.reference
+
+    module_name = next((m.name for m in pkgutil.iter_modules(rlcourse.reference.__path__)
+                        if m.name.startswith(lab + "_")), None)
+    if module_name is None:
+        return ()
+    module = importlib.import_module(f"rlcourse.reference.{module_name}")
+    todo, seen, sources = list(names), set(), []
+    while todo:
+        name = todo.pop()
+        obj = getattr(module, name, None)
+        if name in seen or name in exclude or not inspect.isfunction(obj) \
+                or obj.__module__ != module.__name__:
+            continue
+        seen.add(name)
+        source = textwrap.dedent(inspect.getsource(obj))
+        sources.append(source)
+        todo.extend(n.id for n in ast.walk(ast.parse(source)) if isinstance(n, ast.Name))
+    return tuple(sources)
+
+
+def _helper(fn, name: str):
+    """The student's function ``name``, from the namespace ``fn`` was defined in."""
+    from rlcourse.bridge import RemoteCallable
+
+    if isinstance(fn, RemoteCallable):
+        return RemoteCallable(fn.bridge, name=name)
+    namespace = getattr(fn, "__globals__", None) or {}
+    return namespace.get(name, _undefined(name))
+
+
+def _undefined(name: str) -> Callable:
+    def missing(*args, **kwargs):
+        raise NameError(f"name {name!r} is not defined")
+    return missing
+
+
+def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
     check_fn = _load(name, hidden)
     try:
         # A warning would reach stderr, and nbgrader zeroes a test cell that writes there.

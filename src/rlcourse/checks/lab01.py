@@ -340,7 +340,7 @@ def estimate_pair(result, describe: str) -> tuple[float, float]:
         raise  # unreachable: fail raises
 
 
-@register("lab01.estimate_return")
+@register("lab01.estimate_return", uses={"rollout": "lab01.rollout"})
 def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
     """estimate_return(env, policy, n_episodes, max_steps, seed) -> (mean, stderr)."""
     s = 11 * seed

@@ -356,7 +356,7 @@ def sf_gaussian_runner(sf_gradient_gaussian: Callable, f: GaussianObjective, mea
     return run
 
 
-@register("lab02.sf_gradient_gaussian")
+@register("lab02.sf_gradient_gaussian", uses={"gaussian_score": "lab02.gaussian_score"})
 def check_sf_gradient_gaussian(sf_gradient_gaussian: Callable, *, seed: int = 0) -> int:
     """sf_gradient_gaussian(f, mean, log_std, n_samples, rng) -> (grad_mean, grad_log_std)."""
     rng = np.random.default_rng(400 + seed)
@@ -414,7 +414,8 @@ def run_sf_categorical(sf_gradient_categorical: Callable, rewards: np.ndarray,
                      n_samples, "The estimate is mean_i f(a_i) grad log pi(a_i).")
 
 
-@register("lab02.sf_gradient_categorical")
+@register("lab02.sf_gradient_categorical",
+          uses={"categorical_score": "lab02.categorical_score"})
 def check_sf_gradient_categorical(sf_gradient_categorical: Callable, *, seed: int = 0) -> int:
     """sf_gradient_categorical(f, logits, n_samples, rng) -> grad_logits (k,)."""
     rng = np.random.default_rng(500 + seed)
@@ -598,7 +599,8 @@ def run_step_gradient(step_gradient: Callable, threshold: float, mean: float, lo
                      "Estimate it with your sf_gradient_gaussian and f(x) = 1[x > threshold].")
 
 
-@register("lab02.step_gradient")
+@register("lab02.step_gradient", uses={"sf_gradient_gaussian": "lab02.sf_gradient_gaussian",
+                                      "gaussian_score": "lab02.gaussian_score"})
 def check_step_gradient(step_gradient: Callable, *, seed: int = 0) -> int:
     """step_gradient(threshold, mean, log_std, n_samples, rng) -> (estimate (2,), exact (2,))."""
     rng = np.random.default_rng(800 + seed)

@@ -853,7 +853,8 @@ def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, 
              f"episodes, though history says {final:.1f}; return the policy that was trained")
 
 
-@register("lab03.vpg")
+@register("lab03.vpg", uses={"collect_batch": "lab03.collect_batch", "gae": "lab03.gae",
+                             "pg_loss": "lab03.pg_loss"})
 def check_vpg(vpg: Callable, *, seed: int = 0) -> int:
     """vpg(env, total_steps, steps_per_batch=..., seed=..., progress=False) -> VPGResult."""
     # 20 reference seeds end between 116 and 275 (a random policy scores about 22).

@@ -364,7 +364,7 @@ def run_backup_pi(backup_pi: Callable, mdp: TabularMDP, q: np.ndarray, pi: np.nd
     return got
 
 
-@register("lab05.backup_pi")
+@register("lab05.backup_pi", uses={"q_from_v": "lab05.q_from_v", "v_from_q": "lab05.v_from_q"})
 def check_backup_pi(backup_pi: Callable, *, seed: int = 0) -> int:
     """backup_pi(mdp, q, pi) -> (n_states, n_actions)."""
     rng = np.random.default_rng(30 + seed)
@@ -412,7 +412,7 @@ def run_backup_opt(backup_opt: Callable, mdp: TabularMDP, q: np.ndarray, name: s
     return got
 
 
-@register("lab05.backup_opt")
+@register("lab05.backup_opt", uses={"q_from_v": "lab05.q_from_v"})
 def check_backup_opt(backup_opt: Callable, *, seed: int = 0) -> int:
     """backup_opt(mdp, q) -> (n_states, n_actions)."""
     rng = np.random.default_rng(40 + seed)
@@ -567,7 +567,7 @@ def run_evaluate_exact(evaluate_exact: Callable, mdp: TabularMDP, pi: np.ndarray
     return got
 
 
-@register("lab05.evaluate_exact")
+@register("lab05.evaluate_exact", uses={"q_from_v": "lab05.q_from_v"})
 def check_evaluate_exact(evaluate_exact: Callable, *, seed: int = 0) -> int:
     """evaluate_exact(mdp, pi) -> Q^pi (n_states, n_actions)."""
     rng = np.random.default_rng(60 + seed)
@@ -635,7 +635,7 @@ def run_evaluate_iterative(evaluate_iterative: Callable, mdp: TabularMDP, pi: np
     return got
 
 
-@register("lab05.evaluate_iterative")
+@register("lab05.evaluate_iterative", uses={"backup_pi": "lab05.backup_pi"})
 def check_evaluate_iterative(evaluate_iterative: Callable, *, seed: int = 0) -> int:
     """evaluate_iterative(mdp, pi, k, q0=None) -> (B^pi)^k q0."""
     rng = np.random.default_rng(70 + seed)
@@ -895,7 +895,9 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
     return pi, q, history
 
 
-@register("lab05.policy_iteration")
+@register("lab05.policy_iteration", uses={"greedy": "lab05.greedy",
+                                          "evaluate_exact": "lab05.evaluate_exact",
+                                          "evaluate_iterative": "lab05.evaluate_iterative"})
 def check_policy_iteration(policy_iteration: Callable, *, seed: int = 0) -> int:
     """policy_iteration(mdp, k=None, tol, max_iterations) -> (pi, q, history)."""
     rng = np.random.default_rng(90 + seed)

@@ -829,7 +829,7 @@ def _lake_model(env):
     return _LAKE_MODELS[key]
 
 
-@register("lab06.q_learning")
+@register("lab06.q_learning", uses={"q_learning_update": "lab06.q_learning_update"})
 def check_q_learning(q_learning: Callable, *, seed: int = 0) -> int:
     """q_learning(env, n_steps, gamma, step_size, behaviour, seed) -> TDResult."""
     s = 3 + 7 * seed
@@ -922,7 +922,7 @@ def check_sarsa_is_safe(sarsa: Callable, seed: int, n_steps: int = CLIFF_STEPS) 
              "Q(s', a') of the action you take next, not from the max")
 
 
-@register("lab06.sarsa")
+@register("lab06.sarsa", uses={"sarsa_update": "lab06.sarsa_update"})
 def check_sarsa(sarsa: Callable, *, seed: int = 0) -> int:
     """sarsa(env, n_steps, gamma, step_size, policy, seed) -> TDResult."""
     s = 5 + 11 * seed
