@@ -242,7 +242,8 @@ def test_objects_that_cannot_cross_are_named():
 def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
     """Spied watches the helpers a function calls from its own namespace: the arguments come
     back bound to the helper's parameter names, a torch module as a handle the grader can
-    evaluate, and the helpers are put back afterwards, even when the function raises."""
+    evaluate, and the helpers are put back afterwards, even when the function raises (which
+    comes back as data, with the calls made before it)."""
     import torch
 
     from rlcourse.bridge import in_kernel
@@ -277,8 +278,11 @@ def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
     grown = float(after.forward(x).detach()) - float(before.forward(x).detach())
     assert grown == pytest.approx(2.0)
     assert namespace["part"] is part and namespace["fit"] is fit
-    with pytest.raises(StudentError, match="inside the loop"):
-        in_kernel(Spied(bridge.function("broken"), (2,), {}, ("part",))).run()
+    # A function that raises is answered as data: the error, and the calls made before it.
+    failed = in_kernel(Spied(bridge.function("broken"), (2,), {}, ("part",))).run()
+    assert failed["raised"]["type"] == "ValueError" and failed["result"] is None
+    assert "inside the loop" in failed["raised"]["message"] and "line" in failed["raised"]["where"]
+    assert [c["name"] for c in failed["calls"]] == ["part"] and not failed["calls"][0]["raised"]
     assert namespace["part"] is part
 
 

@@ -665,6 +665,20 @@ class RngUse(Portable):
         return first, second, self._draws(np.random.default_rng(self.seed + 1))
 
 
+def _student_line(exc: BaseException) -> str:
+    """`` (line N: `code`)`` of the last frame of ``exc`` outside this package, or ``""``."""
+    import traceback
+
+    here = __file__.rsplit("/", 1)[0]
+    frames = [f for f in traceback.extract_tb(exc.__traceback__)
+              if not f.filename.startswith(here)]
+    if not frames:
+        return ""
+    last = frames[-1]
+    return f" (line {last.lineno}: `{last.line.strip()}`)" if last.line else \
+        f" (line {last.lineno})"
+
+
 def _snapshot(value, depth: int = 0):
     """What a watched call was given or gave, as it was at that moment, in a form that crosses
     the bridge: arrays and tensors copied, a torch module deep-copied (it goes back as a handle
@@ -703,9 +717,11 @@ class Spied(Portable):
     among the arguments is recorded again after the call (``"after"``), as the call left it.
     The globals are put back when ``fn`` returns or raises.
 
-    Answers ``{"result": fn's answer, "calls": [{"name", "arguments", "result", "after"}, ...]
-    in the order they happened, "counts": {name: how many calls in all}}``. A check replays
-    one iteration from this against the definitions.
+    Answers ``{"result": fn's answer, "raised": None, or the exception fn raised as
+    ``{"type", "message", "where"}``, "calls": [{"name", "arguments", "result", "after",
+    "raised"}, ...] in the order they were made, "counts": {name: how many calls in all}}``. A
+    check replays one iteration from this against the definitions, even when ``fn`` failed:
+    a helper that raised because it was passed the wrong thing is named that way.
     """
 
     def __init__(self, fn: Callable, args: tuple, kwargs: dict, watch: tuple, limit: int = 1):
@@ -745,23 +761,32 @@ class Spied(Portable):
                 bound = binding.arguments if binding is not None else None
                 if bound is None:
                     bound = {**{f"arg{i}": a for i, a in enumerate(args)}, **kwargs}
-                record = {"name": name, "arguments": {k: _snapshot(v) for k, v in bound.items()}}
-                result = original(*args, **kwargs)
+                record = {"name": name, "arguments": {k: _snapshot(v) for k, v in bound.items()},
+                          "result": None, "after": {}, "raised": False}
+                calls.append(record)
+                try:
+                    result = original(*args, **kwargs)
+                except BaseException:
+                    record["raised"] = True
+                    raise
                 record["result"] = _snapshot(result)
                 record["after"] = {k: _snapshot(v) for k, v in bound.items()
                                    if _is_torch(v) and callable(v)}
-                calls.append(record)
                 return result
 
             return wrapper
 
+        result, raised = None, None
         try:
             for name, original in saved.items():
                 namespace[name] = watched(name, original)
             result = self.fn(*self.args, **self.kwargs)
+        except Exception as exc:  # answered as data, so the check still sees the calls made
+            raised = {"type": type(exc).__name__, "message": str(exc)[:2000],
+                      "where": _student_line(exc)}
         finally:
             namespace.update(saved)
-        return {"result": result, "calls": calls, "counts": counts}
+        return {"result": result, "raised": raised, "calls": calls, "counts": counts}
 
 
 # ---------------------------------------------------------------------------------------------

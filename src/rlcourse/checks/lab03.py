@@ -235,11 +235,15 @@ def judge_per_step(fn: Callable, args: tuple, describe: str, batch: Batch, want:
                    mistakes: list, context: str = "") -> None:
     """Call ``fn(*args)``; fail unless it returns ``want`` ``(T,)``, naming a known mistake."""
     got = as_array(call(fn, *args, describe=describe), describe, (len(batch),))
-    if close(got, want):
+    # Sums of terms of size ~1 computed in float32 carry rounding of about 1e-7 per term, even
+    # where the answer itself is small: allow 2e-6 of the answer's scale (named mistakes are
+    # off by 1e-3 or more).
+    atol = 2e-6 * max(1.0, float(np.abs(want).max(initial=0.0)))
+    if close(got, want, atol=atol):
         return
     hint = diagnose(got, mistakes)
     fail(f"{describe} [{describe_boundaries(batch)}{context}] is wrong "
-         f"{first_mismatch(got, want)}. {hint or ''}")
+         f"{first_mismatch(got, want, atol=atol)}. {hint or ''}")
 
 
 @register("lab03.reward_to_go")
@@ -690,14 +694,15 @@ def _values_of(net, obs: np.ndarray, describe: str) -> np.ndarray:
 
 
 def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma: float,
-                        lam: float) -> None:
+                        lam: float, partial: bool = False) -> None:
     """Replay the first iteration of a student's ``vpg`` from what it passed its parts.
 
     The batch ``collect_batch`` returned must reach ``gae`` as it is (rewards, ``terminated``
     and ``truncated`` kept apart), with vpg's gamma and lambda; ``values`` and
     ``next_values`` must be the value network's outputs on ``obs`` and ``next_obs`` (the
     network as ``fit_value`` received it, or as it left it, for a loop that fits first); and
-    ``fit_value`` must regress on returns, not on the advantages.
+    ``fit_value`` must regress on returns, not on the advantages. With ``partial`` (vpg
+    raised) only what was reached is replayed.
     """
     calls = answer.get("calls") if isinstance(answer, dict) else None
     counts = answer.get("counts") if isinstance(answer, dict) else None
@@ -707,15 +712,19 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
         fail(f"{describe}: the record of what vpg passed its parts came back malformed; run the "
              "notebook from the top in a fresh kernel, and don't redefine rlcourse's helpers")
     missing = [name for name in VPG_PARTS if not counts.get(name)]
-    if missing:
+    if missing and partial and ("collect_batch" in missing or "gae" in missing):
+        return
+    if missing and not partial:
         fail(f"{describe} never called {', '.join(missing)}. Build vpg from this notebook's "
              f"{', '.join(VPG_PARTS)}: the check watches what vpg passes them and replays its "
              "first iteration")
     first = {}
     for record in calls:
         first.setdefault(record.get("name"), record)
-    if any(name not in first for name in VPG_PARTS):
+    if any(name not in first for name in VPG_PARTS) and not partial:
         fail(f"{describe}: the record of what vpg passed its parts came back malformed")
+    if first["collect_batch"].get("raised"):
+        return
     batch = first["collect_batch"]["result"]
     if not isinstance(batch, Batch):
         fail(f"{describe}: collect_batch returned a {type(batch).__name__}; it returns a Batch")
@@ -755,6 +764,8 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
                  f"pass vpg's own {name} on.{ignored}")
     values = as_array(_argument(gae_call, "values", 1), where, (T,), "values")
     next_values = as_array(_argument(gae_call, "next_values", 2), where, (T,), "next_values")
+    if "fit_value" not in first or gae_call.get("raised"):
+        return  # vpg stopped before it fit the value function: nothing more to replay
     fit = first["fit_value"]
     nets = [net for net in (fit["arguments"].get("value"), fit["after"].get("value"))
             if net is not None and not isinstance(net, str)]
@@ -802,9 +813,18 @@ def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, 
                                                 progress=False, **kwargs), VPG_PARTS)
     answer = call(in_kernel(spied).run, describe=describe)
     env.close()
-    result = answer["result"]
+    raised = answer.get("raised") if isinstance(answer, dict) else None
+    # What vpg passed its parts names a mistake even when a part then raised on it.
     check_vpg_iteration(answer, describe, steps_per_batch, kwargs.get("gamma", 0.99),
-                        kwargs.get("lam", 0.95))
+                        kwargs.get("lam", 0.95), partial=raised is not None)
+    if raised is not None:
+        from rlcourse.bridge import StudentError
+
+        def rethrow():
+            raise StudentError(str(raised.get("type", "Error")), str(raised.get("message", "")),
+                               str(raised.get("where", "")))
+        call(rethrow, describe=describe)
+    result = answer["result"]
     history = getattr(result, "history", None)
     if not isinstance(history, dict):
         fail(f"{describe} returned {type(result).__name__}; return a VPGResult whose history is "
