@@ -176,4 +176,10 @@ MUTANTS = [
         (("converged = stable and (k is None or np.abs(q_next - q).max() < tol)",
           "converged = stable"),),
         "changed by less than tol", "check_policy_iteration"),
+    Mutant(
+        "policy_iteration starts from the uniform policy instead of greedy(zeros)",
+        "policy_iteration",
+        (("pi = greedy(q)  # pi_0: action 0 everywhere",
+          "pi = np.full((mdp.n_states, mdp.n_actions), 1.0 / mdp.n_actions)"),),
+        "which is not one-hot (a uniform policy)", "check_policy_iteration"),
 ]
