@@ -249,7 +249,21 @@ def check_rollout(rollout: Callable, *, seed: int = 0) -> int:
             f"and mark it truncated, got {one['rewards'].shape[0]} steps and truncated[-1]="
             f"{bool(one['truncated'][-1])}"
         )
-    n += 3
+    # A hole right of the start: the first step ends the episode, with or without a limit.
+    pit = {"desc": ["SH", "FG"], "is_slippery": False}
+    for max_steps in (1, 10):
+        first = run_rollout(rollout, "FrozenLake-v1", ConstantPolicy(2), "always_right",
+                            max_steps, s, env_kwargs=pit, obs_shape=())
+        if first["rewards"].shape[0] != 1 or not first["terminated"][0] \
+                or first["truncated"][0]:
+            fail(
+                f"rollout(FrozenLake-v1 with a hole right of the start, always_right, "
+                f"max_steps={max_steps}, seed={s}): the first step falls in the hole, so the "
+                "episode has one step and ends terminated (terminated[0] True, truncated[0] "
+                f"False); got {first['rewards'].shape[0]} steps, terminated[0]="
+                f"{bool(first['terminated'][0])}, truncated[0]={bool(first['truncated'][0])}"
+            )
+    n += 4
 
     # Cut off by the env's own time limit.
     traj = run_rollout(rollout, "CartPole-v1", balancing_policy, "balancing_policy", 100, s,
