@@ -11,9 +11,30 @@ rejects one is wrong, not the alternative.
 
 from __future__ import annotations
 
+import json
+import re
 from dataclasses import dataclass
+from pathlib import Path
 
-__all__ = ["Alternative"]
+__all__ = ["Alternative", "reference_bodies"]
+
+_SOLUTIONS = Path(__file__).resolve().parents[2] / "solutions"
+
+
+def reference_bodies(lab: str) -> dict[str, list[str]]:
+    """``{grade_id: [each block between the solution markers, in order]}`` of a lab's answer
+    cells, read from its solution notebook, so that a catalogue edits the reference's own
+    text without copying it. A block runs from the line after ``### BEGIN SOLUTION`` to the
+    line before ``### END SOLUTION``, each line with its indentation and newline."""
+    notebook = json.loads((_SOLUTIONS / lab / f"{lab}.ipynb").read_text(encoding="utf-8"))
+    bodies = {}
+    for cell in notebook["cells"]:
+        nbgrader = cell.get("metadata", {}).get("nbgrader", {})
+        if nbgrader.get("solution") and cell["cell_type"] == "code":
+            source = "".join(cell["source"])
+            bodies[nbgrader["grade_id"]] = re.findall(
+                r"### BEGIN SOLUTION\n(.*?)^[ \t]*### END SOLUTION", source, flags=re.S | re.M)
+    return bodies
 
 
 @dataclass(frozen=True)

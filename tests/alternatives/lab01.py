@@ -7,7 +7,10 @@ See ``tests/alternatives/__init__.py`` for what an :class:`Alternative` holds an
 
 from __future__ import annotations
 
-from tests.alternatives import Alternative
+from tests.alternatives import Alternative, reference_bodies
+
+# The reference's own text of each answer cell, which the alternatives replace.
+_BODIES = reference_bodies("lab01_mdps")
 
 __all__ = ["ALTERNATIVES", "Alternative"]
 
@@ -16,87 +19,20 @@ __all__ = ["ALTERNATIVES", "Alternative"]
 # The reference bodies that some alternatives replace whole, copied from the solution notebook.
 # ---------------------------------------------------------------------------------------------
 
-_ROLLOUT_BODY = """\
-    obs, _ = env.reset(seed=seed)
-    observations, actions, rewards = [obs], [], []
-    terminated_flags, truncated_flags = [], []
-    for t in range(max_steps):
-        action = policy(obs)
-        obs, reward, terminated, truncated, _ = env.step(action)
-        observations.append(obs)
-        actions.append(action)
-        rewards.append(float(reward))
-        # Out of steps without reaching a terminal state: a truncation, not a termination.
-        truncated = (truncated or t == max_steps - 1) and not terminated
-        terminated_flags.append(bool(terminated))
-        truncated_flags.append(bool(truncated))
-        if terminated or truncated:
-            break
-    return Trajectory(
-        obs=np.asarray(observations),
-        actions=np.asarray(actions),
-        rewards=np.asarray(rewards, dtype=np.float64),
-        terminated=np.asarray(terminated_flags, dtype=bool),
-        truncated=np.asarray(truncated_flags, dtype=bool),
-        total_reward=float(np.sum(rewards)),
-    )
-"""
+_ROLLOUT_BODY = _BODIES["rollout"][0]
 
-_ESTIMATE_BODY = """\
-    returns = np.array([rollout(env, policy, max_steps, seed + i).total_reward
-                        for i in range(n_episodes)])
-    return float(returns.mean()), float(returns.std(ddof=1) / np.sqrt(n_episodes))
-"""
+_ESTIMATE_BODY = _BODIES["estimate_return"][0]
 
-_CEM_BODY = """\
-    rng = np.random.default_rng(seed)
-    mean = np.zeros(theta_dim)
-    std = np.full(theta_dim, float(init_std))
-    history = []
-    bar = tqdm(range(n_iterations), desc="CEM", disable=not progress)
-    for _ in bar:
-        thetas = mean + std * rng.standard_normal((population, theta_dim))
-        scores = np.array([objective(theta) for theta in thetas], dtype=np.float64)
-        elite = np.argsort(scores, kind="stable")[-n_elite:]
-        mean = thetas[elite].mean(axis=0)
-        std = thetas[elite].std(axis=0) + extra_std
-        history.append({"mean_score": float(scores.mean()),
-                        "elite_score": float(scores[elite].mean())})
-        bar.set_postfix(mean_score=f"{scores.mean():.1f}", elite=f"{scores[elite].mean():.1f}")
-    return CEMResult(mean=mean, std=std, history=history)
-"""
+_CEM_BODY = _BODIES["cem"][0]
 
 # The distributions cell has one solution block per method; these are their reference bodies.
-_CAT_INIT = """\
-        self.log_probs = logits - torch.logsumexp(logits, dim=-1, keepdim=True)
-"""
-_CAT_SAMPLE = """\
-        probs = self.log_probs.detach().exp()
-        flat = probs.reshape(-1, probs.shape[-1])
-        draws = torch.multinomial(flat, 1, generator=generator)
-        return draws.reshape(probs.shape[:-1])
-"""
-_CAT_LOG_PROB = """\
-        index = torch.as_tensor(actions, dtype=torch.int64).unsqueeze(-1)
-        return self.log_probs.gather(-1, index).squeeze(-1)
-"""
-_CAT_ENTROPY = """\
-        return -(self.log_probs.exp() * self.log_probs).sum(-1)
-"""
-_GAUSS_SAMPLE = """\
-        noise = torch.randn(self.mean.shape, generator=generator, dtype=self.mean.dtype,
-                            device=self.mean.device)
-        return (self.mean + self.log_std.exp() * noise).detach()
-"""
-_GAUSS_LOG_PROB = """\
-        z = (actions - self.mean) / self.log_std.exp()
-        per_dim = -0.5 * z**2 - self.log_std - 0.5 * np.log(2 * np.pi)
-        return per_dim.sum(-1)
-"""
-_GAUSS_ENTROPY = """\
-        per_dim = self.log_std + 0.5 * np.log(2 * np.pi * np.e)
-        return per_dim.expand(self.mean.shape).sum(-1)
-"""
+_CAT_INIT = _BODIES["distributions"][0]
+_CAT_SAMPLE = _BODIES["distributions"][1]
+_CAT_LOG_PROB = _BODIES["distributions"][2]
+_CAT_ENTROPY = _BODIES["distributions"][3]
+_GAUSS_SAMPLE = _BODIES["distributions"][4]
+_GAUSS_LOG_PROB = _BODIES["distributions"][5]
+_GAUSS_ENTROPY = _BODIES["distributions"][6]
 
 
 ALTERNATIVES = [

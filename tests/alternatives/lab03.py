@@ -10,118 +10,12 @@ from __future__ import annotations
 
 import os
 
-from tests.alternatives import Alternative
+from tests.alternatives import Alternative, reference_bodies
 
-_REFERENCE = {
-    "trajectory_score": """\
-    pi = softmax_policy(logits)
-    n_actions = logits.shape[1]
-    per_step = np.eye(n_actions)[actions] - pi[states]      # d log pi(a_t|s_t) / d theta[s_t]
-    score = np.zeros_like(logits)
-    np.add.at(score, states, per_step)                      # a revisited state adds every visit
-    return score
-""",
-    "tabular_pg_estimate": """\
-    pi = softmax_policy(logits)
-    states, actions = np.asarray(batch.obs), np.asarray(batch.actions)
-    per_step = (np.eye(logits.shape[1])[actions] - pi[states]) * weights[:, None]
-    grad = np.zeros_like(logits)
-    np.add.at(grad, states, per_step)
-    return grad / batch.n_episodes      # sum over time, mean over episodes
-""",
-    "total_return": """\
-    ends = terminated | truncated
-    episode = np.concatenate([[0], np.cumsum(ends[:-1])]).astype(int)  # episode index per step
-    totals = np.bincount(episode, weights=rewards)
-    return totals[episode]
-""",
-    "reward_to_go": """\
-    ends = terminated | truncated
-    returns = np.zeros_like(rewards)
-    running = 0.0
-    for t in reversed(range(len(rewards))):
-        if ends[t]:
-            running = 0.0          # step t is its episode's last: nothing after it counts
-        running = rewards[t] + gamma * running
-        returns[t] = running
-    return returns
-""",
-    "pg_loss": """\
-    return -(logp * advantages.detach()).sum() / n_episodes
-""",
-    "time_baseline": """\
-    timesteps = np.asarray(batch.timesteps, dtype=int)
-    sums = np.bincount(timesteps, weights=returns)
-    counts = np.bincount(timesteps)
-    return (sums / np.maximum(counts, 1))[timesteps]
-""",
-    "state_baseline": """\
-    states = np.asarray(batch.obs, dtype=int)
-    sums = np.bincount(states, weights=returns, minlength=n_states)
-    counts = np.bincount(states, minlength=n_states)
-    return (sums / np.maximum(counts, 1))[states]
-""",
-    "td_residuals": """\
-    return rewards + gamma * np.where(terminated, 0.0, next_values) - values
-""",
-    "kstep_advantages": """\
-    T = len(rewards)
-    advantages = np.zeros(T)
-    for t in range(T):
-        partial, discount = 0.0, 1.0
-        for u in range(t, min(t + k, T)):
-            partial += discount * rewards[u]
-            discount *= gamma
-            if terminated[u]:                  # a terminal state is worth 0: no bootstrap
-                break
-            if truncated[u] or u == t + k - 1:  # cut off, or k rewards summed: bootstrap
-                partial += discount * next_values[u]
-                break
-        advantages[t] = partial - values[t]
-    return advantages
-""",
-    "gae": """\
-    deltas = td_residuals(rewards, values, next_values, terminated, gamma)
-    ends = terminated | truncated
-    advantages = np.zeros_like(deltas)
-    running = 0.0
-    for t in reversed(range(len(deltas))):
-        if ends[t]:
-            running = 0.0       # the next step is another episode's
-        running = deltas[t] + gamma * lam * running   # A_t = delta_t + gamma lam A_{t+1}
-        advantages[t] = running
-    return advantages
-""",
-    "collect_batch": """\
-    steps = {k: [] for k in ("obs", "actions", "rewards", "terminated", "truncated",
-                             "next_obs", "timesteps")}
-    episode_returns = []
-    obs, _ = env.reset(seed=seed)
-    t, episode_return = 0, 0.0
-    for i in range(n_steps):
-        action = policy.act(obs)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        episode_return += float(reward)
-        cut = i == n_steps - 1 and not (terminated or truncated)
-        for key, value in (("obs", obs), ("actions", action), ("rewards", reward),
-                           ("terminated", terminated), ("truncated", truncated or cut),
-                           ("next_obs", next_obs), ("timesteps", t)):
-            steps[key].append(value)
-        if terminated or truncated:
-            episode_returns.append(episode_return)
-            obs, _ = env.reset()
-            t, episode_return = 0, 0.0
-        else:
-            obs, t = next_obs, t + 1
-    return Batch(obs=np.asarray(steps["obs"]), actions=np.asarray(steps["actions"]),
-                 rewards=np.asarray(steps["rewards"], dtype=np.float64),
-                 terminated=np.asarray(steps["terminated"], dtype=bool),
-                 truncated=np.asarray(steps["truncated"], dtype=bool),
-                 next_obs=np.asarray(steps["next_obs"]),
-                 timesteps=np.asarray(steps["timesteps"], dtype=np.int64),
-                 episode_returns=np.asarray(episode_returns, dtype=np.float64))
-""",
-}
+# The reference's own text of each answer cell, which the alternatives replace.
+_BODIES = reference_bodies("lab03_policy_gradients")
+
+_REFERENCE = {cell: blocks[0] for cell, blocks in _BODIES.items()}
 
 
 def _rewrite(name: str, cell: str, body: str) -> Alternative:

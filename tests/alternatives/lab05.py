@@ -16,89 +16,34 @@ notebook and the grader agree) holds it to that.
 
 from __future__ import annotations
 
-from tests.alternatives import Alternative
+from tests.alternatives import Alternative, reference_bodies
+
+# The reference's own text of each answer cell, which the alternatives replace.
+_BODIES = reference_bodies("lab05_bellman")
 
 # ---------------------------------------------------------------------------------------------
 # The reference bodies
 # ---------------------------------------------------------------------------------------------
 
-_Q_FROM_V_BODY = """\
-    v_next = np.where(mdp.terminal, 0.0, v)  # a terminal s' is worth 0
-    return mdp.expected_reward() + mdp.gamma * (mdp.P @ v_next)
-"""
+_Q_FROM_V_BODY = _BODIES["relations"][0]
 
-_V_FROM_Q_BODY = """\
-    return (pi * q).sum(axis=1)
-"""
+_V_FROM_Q_BODY = _BODIES["relations"][1]
 
-_ADVANTAGE_BODY = """\
-    return q - v_from_q(q, pi)[:, None]
-"""
+_ADVANTAGE_BODY = _BODIES["relations"][2]
 
-_BACKUP_PI_BODY = """\
-    return q_from_v(mdp, v_from_q(q, pi))
-"""
+_BACKUP_PI_BODY = _BODIES["backups"][0]
 
-_BACKUP_OPT_BODY = """\
-    return q_from_v(mdp, q.max(axis=1))
-"""
+_BACKUP_OPT_BODY = _BODIES["backups"][1]
 
-_GREEDY_BODY = """\
-    best = q.max(axis=1, keepdims=True)
-    actions = np.argmax(q >= best - atol, axis=1)  # argmax of a bool row: the first True
-    return one_hot(actions, q.shape[1])
-"""
+_GREEDY_BODY = _BODIES["backups"][2]
 
-_EVALUATE_EXACT_BODY = """\
-    keep = (~mdp.terminal).astype(np.float64)  # D = diag(1 - terminal)
-    r_pi = (pi * mdp.expected_reward()).sum(axis=1)  # r_pi(s) = sum_a pi(a|s) r(s, a)
-    P_pi = np.einsum("sa,sat->st", pi, mdp.P)  # P_pi[s, s'] = sum_a pi(a|s) P[s, a, s']
-    # (I - gamma P_pi D) V = r_pi; multiplying by keep zeroes the columns of terminal s'.
-    v = np.linalg.solve(np.eye(mdp.n_states) - mdp.gamma * P_pi * keep, r_pi)
-    return q_from_v(mdp, v)
-"""
+_EVALUATE_EXACT_BODY = _BODIES["evaluation"][0]
 
-_EVALUATE_ITERATIVE_BODY = """\
-    q = np.zeros((mdp.n_states, mdp.n_actions)) if q0 is None else np.array(q0, dtype=np.float64)
-    for _ in range(k):
-        q = backup_pi(mdp, q, pi)  # synchronous: the whole new table from the old one
-    return q
-"""
+_EVALUATE_ITERATIVE_BODY = _BODIES["evaluation"][1]
 
-_VALUE_ITERATION_BODY = """\
-    n_states, n_actions = mdp.n_states, mdp.n_actions
-    # The table is kept action-major, q[a * n_states + s], so that the max over actions runs
-    # across a few long rows; numpy is slow at reducing a short last axis.
-    r = mdp.expected_reward().T.reshape(-1)  # (A S,)
-    # gamma P[s, a, s'] (1 - terminal[s']) with rows (a, s): one matrix-vector product per backup.
-    discounted = (mdp.gamma * mdp.P * ~mdp.terminal).transpose(1, 0, 2).reshape(-1, n_states)
-    q = np.zeros(n_actions * n_states)
-    history = []
-    for _ in range(max_iterations):
-        q_next = r + discounted @ q.reshape(n_actions, n_states).max(axis=0)  # Q <- B Q
-        change = float(np.abs(q_next - q).max())
-        history.append(change)
-        q = q_next
-        if change < tol:
-            break
-    return q.reshape(n_actions, n_states).T.copy(), np.array(history)
-"""
+_VALUE_ITERATION_BODY = _BODIES["value_iteration"][0]
 
-_POLICY_ITERATION_BODY = """\
-    q = np.zeros((mdp.n_states, mdp.n_actions))
-    pi = greedy(q)  # pi_0: action 0 everywhere
-    history = []
-    for _ in range(max_iterations):
-        q_next = evaluate_exact(mdp, pi) if k is None else evaluate_iterative(mdp, pi, k, q0=q)
-        history.append((pi, q_next))
-        pi_next = greedy(q_next)  # improve
-        stable = np.array_equal(pi_next, pi)
-        converged = stable and (k is None or np.abs(q_next - q).max() < tol)
-        q, pi = q_next, pi_next
-        if converged:
-            break
-    return pi, q, history
-"""
+_POLICY_ITERATION_BODY = _BODIES["policy_iteration"][0]
 
 # ---------------------------------------------------------------------------------------------
 # (a) q_from_v, v_from_q, advantage

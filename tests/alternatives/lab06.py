@@ -7,15 +7,14 @@ reference (``_Q_LEARNING_BODY``, ``_SARSA_BODY``) by another loop.
 
 from __future__ import annotations
 
-from tests.alternatives import Alternative
+from tests.alternatives import Alternative, reference_bodies
+
+# The reference's own text of each answer cell, which the alternatives replace.
+_BODIES = reference_bodies("lab06_sampled_backups")
 
 # The reference bodies, replaced whole by the loop alternatives.
 
-_EPSILON_GREEDY_BODY = """\
-    if rng.random() < epsilon:
-        return int(rng.integers(q_values.shape[0]))
-    return int(np.argmax(q_values))
-"""
+_EPSILON_GREEDY_BODY = _BODIES["exploration"][0]
 
 _BOLTZMANN_PROBS_BODY = """\
     logits = (q_values - q_values.max()) / temperature
@@ -23,80 +22,15 @@ _BOLTZMANN_PROBS_BODY = """\
     return weights / weights.sum()
 """
 
-_BOLTZMANN_BODY = """\
-    probs = boltzmann_probs(q_values, temperature)
-    return int(rng.choice(probs.shape[0], p=probs))
-"""
+_BOLTZMANN_BODY = _BODIES["exploration"][2]
 
-_Q_LEARNING_UPDATE_BODY = """\
-    td_target = reward + gamma * (1.0 - float(terminated)) * np.max(q[next_obs])
-    td_error = td_target - q[obs, action]
-    q[obs, action] += alpha * td_error
-    return float(td_error)
-"""
+_Q_LEARNING_UPDATE_BODY = _BODIES["updates"][0]
 
-_SARSA_UPDATE_BODY = """\
-    td_target = reward + gamma * (1.0 - float(terminated)) * q[next_obs, next_action]
-    td_error = td_target - q[obs, action]
-    q[obs, action] += alpha * td_error
-    return float(td_error)
-"""
+_SARSA_UPDATE_BODY = _BODIES["updates"][1]
 
-_Q_LEARNING_BODY = """\
-    rng = np.random.default_rng(seed)
-    q = np.zeros((n_states, n_actions))
-    visits = np.zeros((n_states, n_actions), dtype=np.int64)
-    episode_returns, episode_ends = [], []
-    episode_return = 0.0
-    obs, _ = env.reset(seed=seed)
-    for t in range(n_steps):
-        action = behaviour(q[obs], rng)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        visits[obs, action] += 1
-        alpha = step_size(visits[obs, action])
-        # A time limit is not an ending: only `terminated` stops the bootstrap.
-        q_learning_update(q, obs, action, reward, next_obs, terminated, alpha, gamma)
-        episode_return += float(reward)
-        if terminated or truncated:
-            episode_returns.append(episode_return)
-            episode_ends.append(t + 1)
-            episode_return = 0.0
-            obs, _ = env.reset()
-        else:
-            obs = next_obs
-    return TDResult(q=q, visits=visits,
-                    episode_returns=np.asarray(episode_returns, dtype=np.float64),
-                    episode_ends=np.asarray(episode_ends, dtype=np.int64))
-"""
+_Q_LEARNING_BODY = _BODIES["q_learning"][0]
 
-_SARSA_BODY = """\
-    rng = np.random.default_rng(seed)
-    q = np.zeros((n_states, n_actions))
-    visits = np.zeros((n_states, n_actions), dtype=np.int64)
-    episode_returns, episode_ends = [], []
-    episode_return = 0.0
-    obs, _ = env.reset(seed=seed)
-    action = policy(q[obs], rng)
-    for t in range(n_steps):
-        next_obs, reward, terminated, truncated, _ = env.step(action)
-        # a' ~ pi(. | s') is drawn even at a time limit: the target bootstraps from Q(s', a').
-        next_action = policy(q[next_obs], rng)
-        visits[obs, action] += 1
-        alpha = step_size(visits[obs, action])
-        sarsa_update(q, obs, action, reward, next_obs, next_action, terminated, alpha, gamma)
-        episode_return += float(reward)
-        if terminated or truncated:
-            episode_returns.append(episode_return)
-            episode_ends.append(t + 1)
-            episode_return = 0.0
-            obs, _ = env.reset()
-            action = policy(q[obs], rng)
-        else:
-            obs, action = next_obs, next_action
-    return TDResult(q=q, visits=visits,
-                    episode_returns=np.asarray(episode_returns, dtype=np.float64),
-                    episode_ends=np.asarray(episode_ends, dtype=np.int64))
-"""
+_SARSA_BODY = _BODIES["sarsa"][0]
 
 
 ALTERNATIVES = [
