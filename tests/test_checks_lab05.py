@@ -214,3 +214,28 @@ def test_a_borrowed_helper_carries_no_reference_of_the_exercise_being_graded():
         "    return found(mdp, k, tol, max_iterations)\n", namespace)
     verdict = run_check("lab05.policy_iteration", namespace["policy_iteration"])
     assert not verdict.passed and "only my own code here" in verdict.message, verdict.message
+
+
+def test_a_verdict_carries_a_stable_id_of_the_mistake_it_recognized():
+    from tests.conftest import mutant_namespace, mutants_of
+
+    mutant = next(m for m in mutants_of("lab05_bellman") if m.cell == "relations"
+                  and "terminal" in m.name)
+    verdict = run_check("lab05.q_from_v", mutant_namespace("lab05_bellman", mutant)["q_from_v"])
+    assert verdict.mistake == "lab05.q_from_v/does_not_mask_terminal_states", verdict
+    assert run_check("lab05.q_from_v", reference.q_from_v).mistake is None
+
+    def q_from_v(mdp, v):
+        raise NotImplementedError()
+
+    assert run_check("lab05.q_from_v", q_from_v).mistake == "lab05.q_from_v/not_done"
+
+    def q_from_v(mdp, v):  # noqa: F811
+        return {}["missing"]
+
+    assert run_check("lab05.q_from_v", q_from_v).mistake == "lab05.q_from_v/raised_keyerror"
+
+    def q_from_v(mdp, v):  # noqa: F811
+        return np.full((mdp.n_states, mdp.n_actions), 7.0)
+
+    assert run_check("lab05.q_from_v", q_from_v).mistake == "lab05.q_from_v/unnamed"

@@ -403,6 +403,16 @@ def test_exports_hold_every_submission(batch):
     with open(out / "grades.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["student"] for r in rows} == {spreadsheet_safe(n) for n in batch["cases"]}
+    # A cell whose checks failed names their mistakes by id; a passed one names none.
+    named = 0
+    for row in rows:
+        ids = [m for m in row["mistakes"].split(" | ") if m]
+        assert not (row["status"] == "passed" and ids), row
+        assert all(m.startswith("lab01.") and "/" in m for m in ids), row
+        named += bool(ids)
+        if "\u2718" in row["message"]:
+            assert ids, row
+    assert named
     for name in batch["cases"]:
         gradescope = json.loads((out / "gradescope" / safe_name(name) / "results.json").read_text())
         assert gradescope["score"] == batch["results"][name]["score"]

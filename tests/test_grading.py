@@ -306,5 +306,10 @@ def test_a_broken_helper_costs_only_its_own_exercise(lab, name, own, caller, not
             if t["points"] < t["max_points"]}
     assert lost == {own: tests[own]["max_points"]}, {c: tests[c]["messages"] for c in lost}
     assert any(note in m for m in tests[caller]["messages"]), tests[caller]["messages"]
+    # The instructor's table names the mistake by a stable id.
+    helper_check = note.rsplit(" ", 1)[-1]
+    assert any(m.startswith(helper_check + "/") and not m.endswith("/unnamed")
+               for m in tests[own]["mistakes"]), tests[own]["mistakes"]
+    assert tests[caller]["mistakes"] == []
     assert sum(t["points"] for t in tests.values()) == \
         total_points(lab) - tests[own]["max_points"]

@@ -40,12 +40,17 @@ _REGISTRY: dict[str, type] = {}
 
 class CheckFailure(Exception):
     """Raised inside a check (or a helper it handed to student code) to fail it with a message
-    meant for the student."""
+    meant for the student, and, when the check recognized the mistake, its id."""
+
+    def __init__(self, message: str = "", mistake: str | None = None):
+        super().__init__(message)
+        self.mistake = mistake
 
 
-def fail(message: str) -> None:
-    """Fail the running check with ``message``."""
-    raise CheckFailure(message)
+def fail(message: str, mistake: str | None = None) -> None:
+    """Fail the running check with ``message``; ``mistake`` names the mistake recognized
+    (``"ignores_gamma"``), which the verdict carries as ``"labNN.check/ignores_gamma"``."""
+    raise CheckFailure(message, mistake)
 
 
 def grader_only(module: str) -> bool:

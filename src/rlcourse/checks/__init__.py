@@ -58,6 +58,9 @@ class Verdict:
         message: on failure, what is wrong and what to do; on success, a short summary.
         n_cases: how many cases ran before the verdict.
         hidden: whether this was a hidden check.
+        mistake: on failure, a stable id of what went wrong, ``"labNN.check/slug"``: the
+            mistake the check recognized (``lab05.backup_pi/does_not_mask_terminal_states``),
+            ``not_done`` for the stub, ``raised_<error>`` for a crash, ``unnamed`` otherwise.
     """
 
     name: str
@@ -65,6 +68,7 @@ class Verdict:
     message: str
     n_cases: int = 0
     hidden: bool = False
+    mistake: str | None = None
 
 
 class CheckError(AssertionError):
@@ -144,24 +148,32 @@ def call(fn: Callable, *args, describe: str, **kwargs):
     except CheckFailure:
         raise
     except NotImplementedError:
-        raise CheckFailure(_NOT_DONE.format(describe=describe)) from None
+        raise CheckFailure(_NOT_DONE.format(describe=describe), "not_done") from None
     except StudentError as exc:
         if exc.type_name == "CheckFailure":
             raise CheckFailure(exc.message) from None
         if exc.type_name == "NotImplementedError":
-            raise CheckFailure(_NOT_DONE.format(describe=describe)) from None
+            raise CheckFailure(_NOT_DONE.format(describe=describe), "not_done") from None
         if exc.type_name == "NameError" and "is not defined" in exc.message:
             raise CheckFailure(
                 f"{describe}: {exc.message} in your notebook; did you delete or rename its "
-                "answer cell, or skip running it?"
+                "answer cell, or skip running it?", "not_defined"
             ) from None
-        raise CheckFailure(f"{describe} raised {exc.type_name}: {exc.message}{exc.where}") from None
+        raise CheckFailure(f"{describe} raised {exc.type_name}: {exc.message}{exc.where}",
+                           _raised(exc.type_name)) from None
     except BridgeError as exc:
-        raise CheckFailure(f"{describe}: its answer could not be read ({exc})") from None
+        raise CheckFailure(f"{describe}: its answer could not be read ({exc})",
+                           "unreadable_answer") from None
     except Exception as exc:  # the student's code failed: say how and where
         raise CheckFailure(
-            f"{describe} raised {type(exc).__name__}: {exc}{_short_traceback(exc)}"
+            f"{describe} raised {type(exc).__name__}: {exc}{_short_traceback(exc)}",
+            _raised(type(exc).__name__)
         ) from None
+
+
+def _raised(type_name: str) -> str:
+    """The mistake id of a crash: ``raised_valueerror``."""
+    return "raised_" + "".join(c for c in type_name.lower() if c.isalnum())[:40]
 
 
 _NOT_DONE = ("{describe} raised NotImplementedError: the exercise is not done yet. "
@@ -307,7 +319,8 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
     checks_failed = ", ".join(dict.fromkeys(broken.values()))
     note = (f"graded with the reference {names}, since yours fail{'s' if len(broken) == 1 else ''}"
             f" {checks_failed}")
-    return Verdict(name, again.passed, f"{again.message} ({note})", again.n_cases, hidden)
+    return Verdict(name, again.passed, f"{again.message} ({note})", again.n_cases, hidden,
+                   again.mistake)
 
 
 def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
@@ -356,14 +369,18 @@ def _undefined(name: str) -> Callable:
 
 
 def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
+    from rlcourse.checks.toolkit import take_named
+
     check_fn = _load(name, hidden)
+    take_named()  # nothing named yet in this run
     try:
         # A warning would reach stderr, and nbgrader zeroes a test cell that writes there.
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             n_cases = check_fn(*fns, seed=seed)
     except CheckFailure as failure:
-        return Verdict(name, False, str(failure), 0, hidden)
+        named = getattr(failure, "mistake", None) or take_named() or "unnamed"
+        return Verdict(name, False, str(failure), 0, hidden, f"{name}/{named}")
     except Exception as exc:  # a failure the check did not foresee: still a verdict
         return Verdict(
             name,
@@ -371,6 +388,7 @@ def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
             f"the check could not finish: {type(exc).__name__}: {exc}{_short_traceback(exc)}",
             0,
             hidden,
+            f"{name}/check_could_not_finish",
         )
     n_cases = int(n_cases or 0)
     return Verdict(name, True, f"{n_cases} cases passed", n_cases, hidden)

@@ -23,6 +23,7 @@ from rlcourse.checks.toolkit import (
     first_mismatch,
     fmt,
     frequencies_match,
+    mistake_id,
 )
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     BALANCE_WEIGHTS,
@@ -421,7 +422,7 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
         why = next((m for v, m in mistakes if math.isclose(stderr, v, rel_tol=1e-6)),
                    "it should be np.std(returns, ddof=1) / sqrt(n)")
         fail(f"{describe} returned stderr={stderr:.6g}, expected {want:.6g} for the returns "
-             f"{fmt(returns)}: {why}")
+             f"{fmt(returns)}: {why}", mistake=mistake_id(why))
     n += 1
 
     # Stochastic returns against the exact eta(pi) of the tabular model.
@@ -728,14 +729,15 @@ def check_cem_iterations(cem: Callable, center: np.ndarray, seed: int) -> None:
     if all(same):
         fail(f"{describe}: the second iteration drew the same standard normals as the first "
              "(only shifted and scaled): the generator is created again each iteration. Create "
-             "rng = np.random.default_rng(seed) once, before the loop, and keep drawing from it")
+             "rng = np.random.default_rng(seed) once, before the loop, and keep drawing from it",
+             mistake="cem_same_noise_every_iteration")
     scores = -np.sum((second - center) ** 2, axis=1)
     elite = second[np.argsort(scores, kind="stable")[-n_elite:]]
     for ddof in (0, 1):
         if close(std, elite.std(axis=0, ddof=ddof), atol=1e-9, rtol=1e-9):
             fail(f"{describe} returned std = {fmt(std)}, the spread of the last elite alone: "
                  f"extra_std = {extra_std} is added to the refitted standard deviation every "
-                 "iteration, std = elite.std(axis=0) + extra_std")
+                 "iteration, std = elite.std(axis=0) + extra_std", mistake="cem_ignores_extra_std")
 
 
 @register("lab01.cem")

@@ -717,7 +717,7 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
     if missing and not partial:
         fail(f"{describe} never called {', '.join(missing)}. Build vpg from this notebook's "
              f"{', '.join(VPG_PARTS)}: the check watches what vpg passes them and replays its "
-             "first iteration")
+             "first iteration", mistake="loop_skips_a_part")
     first = {}
     for record in calls:
         first.setdefault(record.get("name"), record)
@@ -744,12 +744,13 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
         if np.array_equal(got_terminated, terminated | truncated) and truncated.any():
             fail(f"{where} treats truncation as termination: it was passed terminated | "
                  "truncated. A time limit or the end of the batch is not a terminal state: pass "
-                 "batch.terminated, and batch.truncated apart, so that GAE bootstraps there")
+                 "batch.terminated, and batch.truncated apart, so that GAE bootstraps there",
+                 mistake="loop_truncation_as_termination")
         if not got_terminated.any() and terminated.any():
             fail(f"{where} bootstraps through terminations: the terminated it was passed is "
                  f"False everywhere, but {int(terminated.sum())} steps of the batch entered a "
                  "terminal state. Pass batch.terminated, so that V(s_t+1) is dropped where an "
-                 "episode really ended")
+                 "episode really ended", mistake="loop_bootstraps_through_terminations")
         fail(f"{where} was passed a terminated that differs from the batch's at step "
              f"{int(np.flatnonzero(got_terminated != terminated)[0])}: pass batch.terminated")
     if not np.array_equal(got_truncated, truncated):
@@ -761,7 +762,8 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
             ignored = " It ignores gamma: the advantages must be discounted." \
                 if name == "gamma" and got == 1 else ""
             fail(f"{where} was passed {name}={got!r}, but vpg was called with {name}={want}: "
-                 f"pass vpg's own {name} on.{ignored}")
+                 f"pass vpg's own {name} on.{ignored}",
+                 mistake="loop_ignores_gamma" if ignored else f"loop_wrong_{name}")
     values = as_array(_argument(gae_call, "values", 1), where, (T,), "values")
     next_values = as_array(_argument(gae_call, "next_values", 2), where, (T,), "next_values")
     if "fit_value" not in first or gae_call.get("raised"):
@@ -784,7 +786,7 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
         if close(next_values[alive], values[alive], atol=1e-5, rtol=1e-4):
             fail(f"{where} uses V(s_t) where V(s_t+1) belongs: next_values must be "
                  "value(batch.next_obs), the value of the state each step led to (at the end "
-                 "of an episode, its final observation)")
+                 "of an episode, its final observation)", mistake="loop_values_for_next_values")
         fail(f"{where} was passed next_values that are not the value network's "
              "V(batch.next_obs): compute next_values = value(batch.next_obs)")
     advantages = np.asarray(gae_call["result"], dtype=np.float64).reshape(-1)
@@ -794,10 +796,11 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
             not close(advantages, advantages + values, atol=1e-4, rtol=1e-4):
         fail(f"{describe} fits the value function to the advantages instead of the returns: "
              "fit_value's targets should be advantages + values (the lambda-returns) or the "
-             "rewards-to-go, what V(s) estimates")
+             "rewards-to-go, what V(s) estimates", mistake="loop_fits_value_to_advantages")
     if close(targets, values, atol=1e-6, rtol=1e-6):
         fail(f"{describe} fits the value function to its own predictions (targets = values), "
-             "so it never learns: regress on advantages + values, the lambda-returns")
+             "so it never learns: regress on advantages + values, the lambda-returns",
+             mistake="loop_fits_value_to_itself")
 
 
 def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, seed: int,

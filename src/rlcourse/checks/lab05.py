@@ -19,7 +19,7 @@ import numpy as np
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import CheckFailure, call, fail, register
 from rlcourse.checks.oracles import oracle
-from rlcourse.checks.toolkit import as_array
+from rlcourse.checks.toolkit import as_array, mistake_id
 from rlcourse.mdp import TabularMDP, evaluate_policy
 from rlcourse.probes import Aliases
 
@@ -175,7 +175,7 @@ def expect_close(got: np.ndarray, expected: np.ndarray, describe: str, formula: 
         candidate = np.asarray(candidate, dtype=np.float64)
         if candidate.shape == got.shape and np.isfinite(candidate).all() \
                 and np.allclose(got, candidate, atol=atol, rtol=rtol):
-            fail(f"{describe} is wrong: {message}")
+            fail(f"{describe} is wrong: {message}", mistake_id(message))
     error = np.abs(got - expected) - rtol * np.abs(expected)
     index = tuple(int(i) for i in np.unravel_index(int(np.argmax(error)), got.shape))
     gap = abs(float(got[index]) - float(expected[index]))
@@ -708,7 +708,7 @@ def run_value_iteration(value_iteration: Callable, mdp: TabularMDP, tol: float,
         for history_bad, message in ref["mistakes"]:
             if history.shape == history_bad.shape and np.allclose(history, history_bad, rtol=1e-7,
                                                                    atol=1e-12):
-                fail(f"{describe} is wrong: {message}")
+                fail(f"{describe} is wrong: {message}", mistake_id(message))
         norms = ref["norms"]
         if history.shape[0] >= 2 and np.allclose(history[:2], norms[:2], rtol=1e-7):
             fail(f"{describe}: history[1] = {history[1]:.6g} is ||Q_2||, the size of the table; "
@@ -828,7 +828,8 @@ def run_policy_iteration(policy_iteration: Callable, mdp: TabularMDP, k: int | N
                f"pi_0[s=0] = {np.round(first[0], 4).tolist()}, which is not one-hot"
                + (" (a uniform policy)" if np.allclose(first, 1.0 / mdp.n_actions) else ""))
         fail(f"{describe}: history[0] should hold pi_0 = greedy(zeros), the one-hot policy of "
-             f"action 0 in every state (ties go to the lowest index), got {got}")
+             f"action 0 in every state (ties go to the lowest index), got {got}",
+             mistake="pi0_not_greedy_of_zeros")
     if k == 1:
         for i, (pi_i, q_i) in enumerate(history[: len(vi_iterates)]):
             if np.allclose(q_i, vi_iterates[i], rtol=1e-9, atol=1e-11):

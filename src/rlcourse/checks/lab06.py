@@ -27,7 +27,7 @@ import numpy as np
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import CheckFailure, call, fail, register
 from rlcourse.checks.oracles import oracle
-from rlcourse.checks.toolkit import Z_TOL, fmt, worst_frequency
+from rlcourse.checks.toolkit import Z_TOL, fmt, mistake_id, worst_frequency
 from rlcourse.mdp import evaluate_policy, optimal_q
 from rlcourse.probes import (
     Draws,
@@ -297,23 +297,25 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
             fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from "
                  f"Q[{case.next_obs}, {case.action}] = {q[case.next_obs, case.action]:.6g}: "
                  "either the max over next actions (that is Q-learning) or Q(s', a) with the "
-                 f"action just taken. {wanted}")
+                 f"action just taken. {wanted}", mistake="sarsa_max_or_current_action")
         if is_max:
             fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from max_a' "
-                 f"Q(s', a') = {max(q[case.next_obs]):.6g}: that is Q-learning. {wanted}")
+                 f"Q(s', a') = {max(q[case.next_obs]):.6g}: that is Q-learning. {wanted}",
+                 mistake="sarsa_takes_the_max")
         if is_current:
             fail(f"{describe} returned delta = {td_error:.6g}, which bootstraps from Q(s', a) = "
                  f"Q[{case.next_obs}, {case.action}] = {q[case.next_obs, case.action]:.6g}, "
-                 f"with the action just taken. {wanted}")
+                 f"with the action just taken. {wanted}", mistake="sarsa_current_action")
     if case.terminated and not math.isclose(td_error, expected_error, abs_tol=1e-9):
         if math.isclose(td_error, expected["through_error"], abs_tol=1e-9):
             fail(f"{describe} bootstraps through `terminated`: returned delta = {td_error:.6g}, "
                  f"but a terminal state has no future, so the target is just r and delta = r - "
-                 f"Q(s, a) = {expected_error:.6g}. Multiply the bootstrap by (1 - terminated)")
+                 f"Q(s, a) = {expected_error:.6g}. Multiply the bootstrap by (1 - terminated)",
+                 mistake="bootstraps_through_terminated")
     if not math.isclose(td_error, expected_error, rel_tol=1e-9, abs_tol=1e-9):
         if math.isclose(td_error, -expected_error, rel_tol=1e-9, abs_tol=1e-9):
             fail(f"{describe} returned delta = {td_error:.6g}; the TD error is target - Q(s, a) "
-                 f"= {expected_error:.6g}, not the other way round")
+                 f"= {expected_error:.6g}, not the other way round", mistake="td_error_sign")
         target = expected_error + q[s, a]
         fail(f"{describe} returned delta = {td_error:.6g}, expected {expected_error:.6g} "
              f"(target {target:.6g} - Q[{s}, {a}] = {q[s, a]:.6g}), with q as it was before the "
@@ -321,11 +323,12 @@ def run_update_case(update: Callable, q: np.ndarray, case: UpdateCase, sarsa: bo
     if not math.isclose(table[s, a], expected_value, rel_tol=1e-9, abs_tol=1e-9):
         if math.isclose(table[s, a], q[s, a], abs_tol=1e-12) and case.alpha > 0:
             fail(f"{describe} left q[{s}, {a}] at {q[s, a]:.6g}; update it in place: "
-                 "q[obs, action] += alpha * td_error")
+                 "q[obs, action] += alpha * td_error", mistake="no_update_in_place")
         if math.isclose(table[s, a], expected_error + q[s, a], rel_tol=1e-9, abs_tol=1e-9):
             fail(f"{describe} set q[{s}, {a}] to the target {table[s, a]:.6g}, ignoring the step "
                  f"size alpha = {case.alpha:g}: move only alpha of the way, "
-                 f"q[obs, action] += alpha * td_error = {expected_value:.6g}")
+                 f"q[obs, action] += alpha * td_error = {expected_value:.6g}",
+                 mistake="ignores_alpha")
         fail(f"{describe} set q[{s}, {a}] to {table[s, a]:.6g}; expected Q + alpha * delta = "
              f"{q[s, a]:.6g} + {case.alpha:g} * {expected_error:.6g} = {expected_value:.6g}")
 
@@ -677,7 +680,8 @@ def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
                                      rtol=rtol, atol=atol):
             fail(f"{describe} bootstraps from the action behaviour draws in the next state: "
                  "that is SARSA. Q-learning's target takes max_a' Q(s', a'), whatever the "
-                 "behaviour does next; call behaviour once per step, for the action to take")
+                 "behaviour does next; call behaviour once per step, for the action to take",
+                 mistake="loop_bootstraps_from_next_behaviour_action")
         raise
     shown_wrong = []
 
@@ -695,7 +699,7 @@ def check_replay(loop: Callable, case: LoopCase, sarsa: bool) -> None:
         for mistake, message in _mistakes(sarsa):
             other, _ = replay(steps, n_states, n_actions, case.gamma, step_size, mistake)
             if np.allclose(fields["q"], other, rtol=rtol, atol=atol):
-                fail(f"{describe} {message}")
+                fail(f"{describe} {message}", mistake_id(message))
         if shown_wrong:
             step, shown, expected = shown_wrong[0]
             fail(f"{describe}: before step {step.t} the agent was in state {step.obs}, but "

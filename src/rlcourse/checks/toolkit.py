@@ -23,6 +23,7 @@ the exact policy gradient) are in :mod:`rlcourse.mdp`.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -43,6 +44,8 @@ __all__ = [
     "frequencies_match",
     "is_torch",
     "judge",
+    "mistake_id",
+    "take_named",
     "standard_errors",
     "statistically_close",
     "worst_frequency",
@@ -150,13 +153,39 @@ def first_mismatch(got, expected, atol: float = 1e-8, rtol: float = 1e-6) -> str
     return f"at index {index}: got {got[index]:.6g}, expected {expected[index]:.6g}"
 
 
+def mistake_id(message: str) -> str:
+    """A stable id for a named mistake, from the opening words of its message: its first
+    clause (up to a colon, comma or stop), or more clauses while that has fewer than three
+    words; at most seven. ``"it does not mask terminal states: ..."`` gives
+    ``"does_not_mask_terminal_states"``."""
+    words: list[str] = []
+    for clause in re.split(r"[:;,.(]", message.lower()):
+        words += [w for w in re.findall(r"[a-z0-9_]+", clause) if w not in _FILLER]
+        if len(words) >= 3:
+            break
+    return "_".join(words[:7]) or "unnamed"
+
+
+_FILLER = {"it", "its", "the", "a", "an", "you", "your", "that", "this", "is", "was"}
+_PENDING: list[str] = []  # the mistake the last diagnose named, for the verdict's id
+
+
 def diagnose(got, candidates: list[tuple[np.ndarray, str]], atol: float = 1e-8,
              rtol: float = 1e-6) -> str | None:
-    """The message of the first known mistake whose answer ``got`` matches, or None."""
+    """The message of the first known mistake whose answer ``got`` matches, or None.
+
+    The match is also remembered (:func:`take_named`), so that the check's failure carries
+    the mistake's id even when the message is woven into a longer one."""
     for answer, message in candidates:
         if np.shape(answer) == np.shape(got) and close(got, answer, atol, rtol):
+            _PENDING[:] = [mistake_id(message)]
             return message
     return None
+
+
+def take_named() -> str | None:
+    """The id of the mistake :func:`diagnose` last named, and forget it."""
+    return _PENDING.pop() if _PENDING else None
 
 
 def judge(got, expected, describe: str, mistakes: list[tuple[np.ndarray, str]] = (),
@@ -167,7 +196,7 @@ def judge(got, expected, describe: str, mistakes: list[tuple[np.ndarray, str]] =
         return
     named = diagnose(got, list(mistakes), atol, rtol)
     if named:
-        fail(f"{describe}: {named}")
+        fail(f"{describe}: {named}", take_named())
     fail(f"{describe} is wrong {first_mismatch(got, expected, atol, rtol)}" +
          (f". {formula}" if formula else ""))
 

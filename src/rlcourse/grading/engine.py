@@ -51,6 +51,9 @@ class TestResult:
     status: str  # "passed" or "failed"
     messages: list[str] = field(default_factory=list)  # visible checks' messages
     hidden_failed: bool = False
+    # The failed checks' mistake ids, "labNN.check/slug", hidden ones included: for the
+    # instructor's tables, never shown to the student as a hidden check's reason.
+    mistakes: list[str] = field(default_factory=list)
 
 
 def _source(cell: dict) -> str:
@@ -515,7 +518,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                 grade_id, points, checks = step
                 bridge = KernelBridge(kernel, limits.cell_seconds, deadline,
                                       limits.notebook_seconds)
-                messages, hidden_failed, passed = [], False, True
+                messages, hidden_failed, passed, mistakes = [], False, True, []
                 for c in checks:
                     fns = [RemoteCallable(bridge, name=a) for a in c.args]
                     verdict = run_check(c.name, *fns, seed=c.seed, hidden=c.hidden)
@@ -524,6 +527,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                             messages.append(f"\u2714 {c.name}: {verdict.message}")
                         continue
                     passed = False
+                    mistakes.append(verdict.mistake or f"{c.name}/unnamed")
                     if c.hidden:
                         hidden_failed = True
                         # Say why only when the reason gives nothing of the checks away.
@@ -537,7 +541,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                     _restart(kernel, ran, deadline)
                 result["tests"].append(asdict(TestResult(
                     grade_id, points if passed else 0.0, points,
-                    "passed" if passed else "failed", messages, hidden_failed)))
+                    "passed" if passed else "failed", messages, hidden_failed, mistakes)))
         except Exception as exc:  # the grader could not run the notebook at all
             result["error"] = _cap(f"grading stopped: {type(exc).__name__}: {exc}")
         finally:

@@ -39,8 +39,9 @@ def spreadsheet_safe(value):
 
 
 def write_csv(results: list[dict], path: Path, strays: list[str] | None = None) -> None:
-    """One row per student and graded cell: points, max points, status, message; then one
-    warning row per stray file that was found and not graded. Text that a spreadsheet would
+    """One row per student and graded cell: points, max points, status, message, and the ids
+    of the mistakes the checks recognized; then one warning row per stray file that was found
+    and not graded. Text that a spreadsheet would
     read as a formula is neutralized (see :func:`spreadsheet_safe`)."""
     rows = []
     for r in sorted(results, key=lambda r: r["student"]):
@@ -48,17 +49,19 @@ def write_csv(results: list[dict], path: Path, strays: list[str] | None = None) 
             rows.append({"student": r["student"], "lab": r["lab"], "test": t["grade_id"],
                          "points": t["points"], "max_points": t["max_points"],
                          "status": t["status"], "message": " | ".join(t["messages"]),
-                         "error": r["error"] or "", "flags": " | ".join(r["flags"])})
+                         "error": r["error"] or "", "flags": " | ".join(r["flags"]),
+                         "mistakes": " | ".join(t.get("mistakes", []))})
     lab = results[0]["lab"] if results else ""
     for stray in strays or []:
         rows.append({"student": "", "lab": lab, "test": "", "points": "", "max_points": "",
                      "status": "not graded", "message": "", "error": "WARNING: " + stray,
-                     "flags": ""})
+                     "flags": "", "mistakes": ""})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=["student", "lab", "test", "points", "max_points",
-                                               "status", "message", "error", "flags"])
+                                               "status", "message", "error", "flags",
+                                               "mistakes"])
         writer.writeheader()
         writer.writerows({k: spreadsheet_safe(v) for k, v in row.items()} for row in rows)
     tmp.replace(path)
