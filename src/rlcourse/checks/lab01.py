@@ -93,7 +93,8 @@ def well_formed(traj, describe: str, obs_shape: tuple[int, ...]) -> dict[str, np
     if out["terminated"][-1] and out["truncated"][-1]:
         fail(
             f"{describe}: the last step is marked both terminated and truncated; an episode "
-            "that reached a terminal state was not cut off, so keep terminated only"
+            "that reached a terminal state was not cut off, so keep terminated only",
+            mistake="both_terminated_and_truncated"
         )
     if not (out["terminated"][-1] or out["truncated"][-1]):
         fail(
@@ -106,7 +107,8 @@ def well_formed(traj, describe: str, obs_shape: tuple[int, ...]) -> dict[str, np
     if not math.isclose(float(total), float(rewards.sum()), rel_tol=1e-9, abs_tol=1e-9):
         fail(
             f"{describe}: total_reward is {float(total):g} but sum(rewards) is "
-            f"{float(rewards.sum()):g}; total_reward is R(tau), the sum of every reward"
+            f"{float(rewards.sum()):g}; total_reward is R(tau), the sum of every reward",
+            mistake="total_reward_not_the_sum"
         )
     return out
 
@@ -120,7 +122,8 @@ def replay(env_id: str, env_kwargs: dict, traj: dict, seed: int, describe: str) 
             fail(
                 f"{describe}: obs[0] is {traj['obs'][0]!r}, not the observation that "
                 f"env.reset(seed={seed}) gives ({obs!r}). Reset with the seed you are given, and "
-                "store the observation the policy sees before each action"
+                "store the observation the policy sees before each action",
+                mistake="reset_without_seed"
             )
         T = traj["rewards"].shape[0]
         for t in range(T):
@@ -142,7 +145,7 @@ def replay(env_id: str, env_kwargs: dict, traj: dict, seed: int, describe: str) 
                 fail(
                     f"{describe}: terminated[{t}] is {bool(traj['terminated'][t])} but env.step "
                     f"returned terminated={bool(terminated)} at step {t}; copy terminated from the "
-                    "env, and never set it for a time limit"
+                    "env, and never set it for a time limit", mistake="time_limit_as_termination"
                 )
             if truncated and not terminated and t == T - 1 and not traj["truncated"][t]:
                 fail(
@@ -179,7 +182,7 @@ def run_rollout(rollout: Callable, env_id: str, policy: Callable, policy_name: s
     if T > max_steps:
         fail(
             f"`rollout` must stop at `truncated` too: the episode at seed {seed} ran past "
-            f"max_steps={max_steps} ({T} steps)"
+            f"max_steps={max_steps} ({T} steps)", mistake="ignores_max_steps"
         )
     if len(recorder.seen) != T:
         fail(f"{describe}: the policy was asked for {len(recorder.seen)} actions in {T} steps; "
@@ -374,10 +377,12 @@ def check_estimate_return(estimate_return: Callable, *, seed: int = 0) -> int:
     seeds = env.reset_seeds
     if seeds != [s + i for i in range(5)]:
         if len(seeds) != 5:
-            fail(f"{describe} reset the env {len(seeds)} times; it should run exactly 5 episodes")
+            fail(f"{describe} reset the env {len(seeds)} times; it should run exactly 5 episodes",
+                 mistake="wrong_number_of_episodes")
         fail(
             f"{describe} reset its episodes with seeds {seeds}; episode i must use seed + i "
-            f"({[s + i for i in range(5)]}) so the episodes are independent and reproducible"
+            f"({[s + i for i in range(5)]}) so the episodes are independent and reproducible",
+            mistake="episodes_share_a_seed"
         )
     if not math.isclose(mean, 50.0, abs_tol=1e-9):
         fail(
@@ -689,7 +694,7 @@ def run_cem_on_quadratic(cem: Callable, center: np.ndarray, seed: int, n_iterati
         if elite_score < mean_score - 1e-9:
             fail(f"{describe}: history[{i}] has elite_score {elite_score:.4g} below mean_score "
                  f"{mean_score:.4g}; the elite must be the highest scores (np.argsort sorts "
-                 "ascending, so take the last n_elite)")
+                 "ascending, so take the last n_elite)", mistake="elite_lowest_scores")
     error = float(np.max(np.abs(mean - center)))
     if error > 0.05:
         start = -float(np.sum(center**2))
@@ -760,10 +765,11 @@ def check_cem(cross_entropy_method: Callable, *, seed: int = 0) -> int:
 
     if not np.array_equal(short(seed), short(seed)):
         fail("cross_entropy_method gave different results for the same seed; draw every sample "
-             "from np.random.default_rng(seed)")
+             "from np.random.default_rng(seed)", mistake="not_reproducible")
     if np.array_equal(short(seed), short(seed + 1)):
         fail("cross_entropy_method gave the same result for seeds "
-             f"{seed} and {seed + 1}; draw every sample from np.random.default_rng(seed)")
+             f"{seed} and {seed + 1}; draw every sample from np.random.default_rng(seed)",
+             mistake="same_result_for_two_seeds")
     n += 2
 
     # The real thing: a linear policy on CartPole-v1.
