@@ -33,6 +33,7 @@ from rlcourse.checks.toolkit import (  # noqa: F401  (hidden checks import them 
     diagnose,
     first_mismatch,
     is_torch,
+    mistake_id,
     standard_errors,
     statistically_close,
 )
@@ -97,7 +98,7 @@ def compare_estimate(got: np.ndarray, exact: np.ndarray, se: np.ndarray, describ
     for answer, answer_se, message in known:
         if np.abs(answer).max() > 1e-9 and statistically_close(got, answer, answer_se) \
                 and not statistically_close(answer, exact, se):
-            fail(f"{describe}: {message}")
+            fail(f"{describe}: {message}", mistake_id(message))
     z = np.abs(got - exact) / se
     i = int(np.argmax(z))
     fail(f"{describe}: {names[i]} = {got[i]:.4g}, but the exact gradient is {exact[i]:.4g}; a "
@@ -114,19 +115,21 @@ def check_points(f: GaussianObjective, describe: str, n_samples: int, mean: np.n
                  log_std: np.ndarray, sampler: str) -> None:
     """The points ``f`` saw: ``n_samples`` distinct draws from ``N(mean, exp(log_std)^2)``."""
     if f.n_points == 0:
-        fail(f"{describe} never called f; evaluate f at the samples")
+        fail(f"{describe} never called f; evaluate f at the samples", mistake="never_calls_f")
     if f.n_distinct == 1 and n_samples > 1:
         fail(f"{describe} evaluated f at one sample only ({f.n_points} evaluations of the same "
              f"point): you are reusing one sample for all {n_samples} terms. Draw n_samples "
-             f"independent points, {sampler}")
+             f"independent points, {sampler}", mistake="reuses_one_sample")
     # Samples drawn in float32 repeat by chance (about 6 in 30 000 in one dimension), so a few
     # repeats, up to one in a thousand, are not read as reuse.
     if f.n_distinct < n_samples - n_samples // 1000:
         fail(f"{describe} evaluated f at {f.n_distinct} distinct points; it should draw "
-             f"n_samples = {n_samples} independent samples and evaluate f at each ({sampler})")
+             f"n_samples = {n_samples} independent samples and evaluate f at each ({sampler})",
+             mistake="too_few_distinct_samples")
     if f.n_distinct > n_samples:
         fail(f"{describe} evaluated f at {f.n_distinct} distinct points, more than "
-             f"n_samples = {n_samples}: use the same samples for f(x) and for the gradient terms")
+             f"n_samples = {n_samples}: use the same samples for f(x) and for the gradient terms",
+             mistake="too_many_samples")
     n = f.n_points
     sample_mean = f.point_sum / n
     sample_std = np.sqrt(np.maximum(f.point_sq_sum / n - sample_mean**2, 0.0))
@@ -136,7 +139,8 @@ def check_points(f: GaussianObjective, describe: str, n_samples: int, mean: np.n
             (np.abs(sample_std - std) > 6 * std / math.sqrt(2 * n) + 1e-12).any():
         fail(f"{describe}: the points f was evaluated at have mean {sample_mean.round(3)} and "
              f"std {sample_std.round(3)}, but samples of N(mean, exp(log_std)^2) should have mean "
-             f"{mean.round(3)} and std exp(log_std) = {std.round(3)}; draw {sampler}")
+             f"{mean.round(3)} and std exp(log_std) = {std.round(3)}; draw {sampler}",
+             mistake="samples_from_wrong_distribution")
 
 
 def check_variance_scaling(run: Callable[[int, int], np.ndarray], describe: str, seed: int,
