@@ -89,8 +89,10 @@ def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
     nb = with_answer("rollout", WRONG_ROLLOUT)
     answer_cell(nb, "check_rollout")["metadata"]["nbgrader"]["points"] = 100
     answer_cell(nb, "check_rollout")["metadata"]["nbgrader"]["grade_id"] = "mine"
-    # (estimate_return calls rollout, so it fails too; the other two exercises don't.)
-    cases["edited-test-metadata"] = (nb, {"score": FULL - 5, "cells": {"check_rollout": 0.0,
+    # (estimate_return calls rollout, and is graded with the reference's since this one fails
+    # its own check: a mistake costs only its own exercise.)
+    cases["edited-test-metadata"] = (nb, {"score": FULL - 3, "cells": {"check_rollout": 0.0,
+                                                                    "check_estimate_return": 2.0,
                                                                     "check_distributions": 3.0}})
 
     # A missing answer cell scores 0 and says why; a duplicated one is graded once.

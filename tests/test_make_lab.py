@@ -68,7 +68,7 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
         cells = model["content"]["cells"]
         checks = [cell_source(c) for c in cells
                   if c["metadata"].get("nbgrader", {}).get("grade")]
-        assert 'check("lab01.rollout", rollout)' in checks
+        assert 'with checks():\n    check("lab01.rollout", rollout)' in checks
         stubs = [cell_source(c) for c in cells
                  if c["metadata"].get("nbgrader", {}).get("solution")]
         assert stubs and all("raise NotImplementedError()" in s for s in stubs)

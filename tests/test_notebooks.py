@@ -88,6 +88,8 @@ def test_nbgrader_metadata_survives_the_release(lab):
 
 @pytest.mark.parametrize("lab", LABS)
 def test_lab_shows_stubs_and_one_line_check_cells(lab):
+    """Students see stubs, and graded cells of one check per line inside ``with checks():``
+    (every check runs and prints its verdict)."""
     for grade_id, cell in cells_by_grade_id(lab_path(lab)).items():
         meta, text = cell["metadata"]["nbgrader"], cell_source(cell)
         assert "BEGIN SOLUTION" not in text and "HIDDEN TESTS" not in text
@@ -95,7 +97,8 @@ def test_lab_shows_stubs_and_one_line_check_cells(lab):
             assert "raise NotImplementedError()" in text, grade_id
         if meta.get("grade"):
             lines = [line for line in text.splitlines() if line.strip()]
-            assert lines and all(line.startswith("check(") for line in lines), (grade_id, lines)
+            assert lines[0] == "with checks():" and len(lines) > 1, (grade_id, lines)
+            assert all(line.startswith("    check(") for line in lines[1:]), (grade_id, lines)
     solution = cells_by_grade_id(REPO / "solutions" / lab / f"{lab}.ipynb")
     hidden = [g for g, c in solution.items() if "BEGIN HIDDEN TESTS" in cell_source(c)]
     assert hidden, "the solution notebook has no hidden tests"
