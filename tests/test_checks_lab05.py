@@ -239,3 +239,19 @@ def test_a_verdict_carries_a_stable_id_of_the_mistake_it_recognized():
         return np.full((mdp.n_states, mdp.n_actions), 7.0)
 
     assert run_check("lab05.q_from_v", q_from_v).mistake == "lab05.q_from_v/unnamed"
+
+
+def test_a_helper_that_passes_only_with_borrowed_helpers_lends_them_on():
+    """A broken q_from_v breaks the student's (correct) backup_pi, which evaluate_iterative
+    calls: evaluate_iterative is graded with the reference q_from_v, and keeps its points."""
+    from tests.conftest import mutant_namespace, mutants_of
+
+    mutant = next(m for m in mutants_of("lab05_bellman") if m.cell == "relations"
+                  and "terminal" in m.name)
+    namespace = mutant_namespace("lab05_bellman", mutant)
+    helper = run_check("lab05.backup_pi", namespace["backup_pi"])
+    assert helper.passed and helper.borrowed == (("q_from_v", "lab05.q_from_v"),), helper
+    verdict = run_check("lab05.evaluate_iterative", namespace["evaluate_iterative"])
+    assert verdict.passed, verdict.message
+    assert "graded with the reference `q_from_v`, since yours fails lab05.q_from_v" \
+        in verdict.message

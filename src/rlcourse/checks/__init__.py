@@ -61,6 +61,8 @@ class Verdict:
         mistake: on failure, a stable id of what went wrong, ``"labNN.check/slug"``: the
             mistake the check recognized (``lab05.backup_pi/does_not_mask_terminal_states``),
             ``not_done`` for the stub, ``raised_<error>`` for a crash, ``unnamed`` otherwise.
+        borrowed: ``(helper, its check)`` pairs of the reference's helpers it was graded with
+            (see :func:`run_check`).
     """
 
     name: str
@@ -69,6 +71,7 @@ class Verdict:
     n_cases: int = 0
     hidden: bool = False
     mistake: str | None = None
+    borrowed: tuple[tuple[str, str], ...] = ()
 
 
 class CheckError(AssertionError):
@@ -293,8 +296,14 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
         return verdict
     if name not in _USES:
         _load_all(_lab_of(name), hidden=False)
-    broken = {helper: helper_check for helper, helper_check in _USES.get(name, {}).items()
-              if not run_check(helper_check, _helper(fns[0], helper), seed=seed).passed}
+    broken: dict[str, str] = {}
+    for helper, helper_check in _USES.get(name, {}).items():
+        helper_verdict = run_check(helper_check, _helper(fns[0], helper), seed=seed)
+        if not helper_verdict.passed:
+            broken[helper] = helper_check
+        # A helper that passed only with references standing in for its own helpers calls
+        # the student's broken ones here too: lend those.
+        broken.update(helper_verdict.borrowed)
     if not broken:
         return verdict
     from rlcourse.bridge import in_kernel
@@ -320,7 +329,7 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
     note = (f"graded with the reference {names}, since yours fail{'s' if len(broken) == 1 else ''}"
             f" {checks_failed}")
     return Verdict(name, again.passed, f"{again.message} ({note})", again.n_cases, hidden,
-                   again.mistake)
+                   again.mistake, tuple(broken.items()))
 
 
 def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
