@@ -313,3 +313,25 @@ def test_a_broken_helper_costs_only_its_own_exercise(lab, name, own, caller, not
     assert tests[caller]["mistakes"] == []
     assert sum(t["points"] for t in tests.values()) == \
         total_points(lab) - tests[own]["max_points"]
+
+
+def test_the_kernels_stand_in_for_the_checks_defines_all_a_notebook_imports():
+    """While a submission is graded the kernel imports a stand-in for rlcourse.checks; a name
+    the notebook imports from it and the stand-in lacks would stop the import cell there,
+    silently, and leave the rest of that cell (the seeding) unrun."""
+    import ast
+
+    from rlcourse.grading.engine import CHECKS_STUB
+
+    stub: dict = {}
+    exec(compile(CHECKS_STUB, "<checks stub>", "exec"), stub)
+    for lab in LABS:
+        for cell in load_notebook(solution_path(lab))["cells"]:
+            if cell["cell_type"] != "code":
+                continue
+            for node in ast.walk(ast.parse(cell_source(cell))):
+                if isinstance(node, ast.ImportFrom) and node.module == "rlcourse.checks":
+                    missing = [a.name for a in node.names if a.name not in stub]
+                    assert not missing, f"{lab}: the stand-in lacks {missing}"
+    with stub["checks"]():
+        stub["check"]("lab01.rollout", None)

@@ -569,6 +569,14 @@ class CheckError(AssertionError):
 
 def check(name, *fns, seed=0, hidden=False):
     print(f"{name}: checked by the grader")
+
+
+class checks:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 '''
 
 
