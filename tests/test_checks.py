@@ -17,6 +17,7 @@ What is particular to a lab (its oracles, closed forms, figures) stays in
 from __future__ import annotations
 
 import importlib
+import re
 
 import pytest
 
@@ -109,3 +110,20 @@ def test_each_mistake_fails_with_a_message_that_names_it(lab, index, seed, mode)
     verdict = mutant_first_failure(lab, mutant, seed, mode)
     assert verdict is not None, f"no check of {mutant.test_cell} caught: {mutant.name}"
     assert mutant.message in verdict.message, verdict.message
+    assert re.fullmatch(rf"{re.escape(verdict.name)}/[a-z0-9_]+", verdict.mistake), \
+        verdict.mistake
+
+
+@pytest.mark.parametrize("lab", LABS)
+def test_a_mistake_gets_the_same_id_at_every_seed(lab):
+    """The class report counts mistakes by id, so an id must not depend on the case's numbers.
+    An id is ``unnamed`` only where the check did not recognize the answer."""
+    changing, unnamed = {}, 0
+    mutants = [m for m in mutants_of(lab) if m.cell != "vpg"]  # vpg's ids are written by hand
+    for mutant in mutants:
+        ids = {mutant_first_failure(lab, mutant, seed).mistake for seed in (0, 1, 2)}
+        if len(ids) > 1:
+            changing[mutant.name] = sorted(ids)
+        unnamed += any(i.endswith("/unnamed") for i in ids)
+    assert not changing, changing
+    assert unnamed <= len(mutants) // 4, f"{unnamed} of {len(mutants)} mistakes are unnamed"

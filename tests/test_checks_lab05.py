@@ -241,6 +241,26 @@ def test_a_verdict_carries_a_stable_id_of_the_mistake_it_recognized():
     assert run_check("lab05.q_from_v", q_from_v).mistake == "lab05.q_from_v/unnamed"
 
 
+@pytest.mark.parametrize(("message", "slug"), [
+    ("rollout(CartPole-v1, balancing_policy, max_steps=50, seed=3): obs has 50 rows for 50 "
+     "steps; it should have 51", "obs_has_rows_for_steps"),
+    ("collect_batch(gym.make('CartPole-v1', max_episode_steps=20), policy, n_steps=97, seed=40), "
+     "step 19: batch.next_obs[19] is not the observation env.step returned",
+     "batch_next_obs_not_observation_env"),
+    ("Categorical(logits of size 1000).log_prob(actions) is not finite (nan)", "not_finite_nan"),
+    ("q_learning(env, n_steps=1500, seed=3) on FrozenLake-v1 (max_episode_steps=4, a reward for "
+     "each state) kept stepping after step 1, which terminated", "kept_stepping_after_step"),
+    ("cross_entropy_method(f, theta_dim=3) with f(theta) = -||theta - c||^2: after 30 "
+     "iterations the mean should be within 0.05 of c", "after_iterations_mean_should_be_within_of"),
+])
+def test_an_unnamed_failure_gets_an_id_from_what_its_message_says_is_wrong(message, slug):
+    from rlcourse.checks.toolkit import failure_id
+
+    assert failure_id(message) == slug
+    # The same failure on other inputs (other numbers) gets the same id.
+    assert failure_id(message.replace("3", "7").replace("50", "20")) == slug
+
+
 def test_a_helper_that_passes_only_with_borrowed_helpers_lends_them_on():
     """A broken q_from_v breaks the student's (correct) backup_pi, which evaluate_iterative
     calls: evaluate_iterative is graded with the reference q_from_v, and keeps its points."""
@@ -255,3 +275,33 @@ def test_a_helper_that_passes_only_with_borrowed_helpers_lends_them_on():
     assert verdict.passed, verdict.message
     assert "graded with the reference `q_from_v`, since yours fails lab05.q_from_v" \
         in verdict.message
+
+
+def test_a_helpers_verdict_is_computed_once_per_graded_cell(monkeypatch):
+    """The visible and the hidden policy_iteration check both fall back on the reference
+    greedy; within one cell (``with checks():``, or the grader's cell) greedy's own check runs
+    once, and its verdict still reaches both. Outside such a scope nothing is cached."""
+    import rlcourse.checks as checks_module
+    from rlcourse.checks import helper_verdicts
+    from tests.conftest import mutant_namespace, mutants_of
+
+    runs = []
+    real = checks_module._run_once
+
+    def counting(name, *args, **kwargs):
+        runs.append(name)
+        return real(name, *args, **kwargs)
+
+    monkeypatch.setattr(checks_module, "_run_once", counting)
+    mutant = next(m for m in mutants_of("lab05_bellman") if m.name.startswith("greedy takes"))
+    namespace = mutant_namespace("lab05_bellman", mutant)
+    with helper_verdicts():
+        for hidden in (False, True):
+            verdict = run_check("lab05.policy_iteration", namespace["policy_iteration"],
+                                hidden=hidden)
+            assert verdict.passed and "since yours fails lab05.greedy" in verdict.message
+    assert runs.count("lab05.greedy") == 1, runs
+    runs.clear()
+    for hidden in (False, True):
+        run_check("lab05.policy_iteration", namespace["policy_iteration"], hidden=hidden)
+    assert runs.count("lab05.greedy") == 2, runs

@@ -84,3 +84,28 @@ def test_an_unfinished_loop_is_told_to_replace_the_stub():
     verdict = run_check("lab06.q_learning", q_learning)
     assert not verdict.passed
     assert "Replace `raise NotImplementedError()` with your code" in verdict.message
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_loop_cases_reach_every_episode_boundary_corner(seed):
+    """The replays of both loops meet, at every seed: a fall into a hole on the step the time
+    limit ends (terminated and truncated at once), a termination on an episode's first step,
+    and plain truncations. The counts are of the reference's runs; a student's loop that
+    follows its behaviour sees the same env."""
+    from rlcourse.checks import lab06 as c
+    from rlcourse.reference import lab06_sampled_backups as ref
+
+    def corners(loop, case, sarsa):
+        _, steps, _, _ = c.run_loop(loop, case, sarsa)
+        both = first = cut = 0
+        new_episode = True
+        for step in steps:
+            both += step.terminated and step.truncated
+            first += new_episode and step.terminated
+            cut += step.truncated and not step.terminated
+            new_episode = step.terminated or step.truncated
+        return np.array([both, first, cut])
+
+    q = sum(corners(ref.q_learning, case, False) for case in c.q_learning_cases(seed))
+    sarsa = sum(corners(ref.sarsa, case, True) for case in c.sarsa_cases(seed))
+    assert (q >= 3).all() and (sarsa >= 3).all(), (q, sarsa)

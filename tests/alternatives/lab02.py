@@ -13,29 +13,12 @@ the answer is right.
 
 from __future__ import annotations
 
-import json
 import textwrap
-from pathlib import Path
 
-from tests.alternatives import Alternative
+from tests.alternatives import Alternative, reference_bodies
 
-NOTEBOOK = (Path(__file__).resolve().parents[2] / "solutions" / "lab02_score_function"
-            / "lab02_score_function.ipynb")
-BEGIN, END = "### BEGIN SOLUTION\n", "    ### END SOLUTION"
-
-
-def _reference_bodies() -> dict[str, str]:
-    """``{grade_id: the reference body between the solution markers}`` of every answer cell."""
-    bodies = {}
-    for cell in json.loads(NOTEBOOK.read_text())["cells"]:
-        nbgrader = cell.get("metadata", {}).get("nbgrader", {})
-        source = "".join(cell["source"])
-        if nbgrader.get("solution") and BEGIN in source:
-            bodies[nbgrader["grade_id"]] = source.split(BEGIN, 1)[1].split(END, 1)[0]
-    return bodies
-
-
-REFERENCE = _reference_bodies()
+# The reference's own body of each answer cell (each has one solution block).
+REFERENCE = {cell: blocks[0] for cell, blocks in reference_bodies("lab02_score_function").items()}
 
 
 def solution(name: str, cell: str, body: str) -> Alternative:

@@ -450,6 +450,32 @@ COLLECT_BATCH = [
                  timesteps=timesteps.astype(np.int64),
                  episode_returns=np.asarray(episode_returns, dtype=np.float64))
 """),
+    _rewrite("lab 01's flags: a step that terminated is never also marked truncated",
+             "collect_batch", """\
+    keys = ("obs", "actions", "rewards", "terminated", "truncated", "next_obs", "timesteps")
+    out = {key: [] for key in keys}
+    episode_returns = []
+    obs, _ = env.reset(seed=seed)
+    t, total = 0, 0.0
+    for i in range(n_steps):
+        action = policy.act(obs)
+        next_obs, reward, term, trunc, _ = env.step(action)
+        total += float(reward)
+        ended = term or trunc
+        # A termination stays a termination, even on the step the time limit ends.
+        cut = (trunc or i == n_steps - 1) and not term
+        for key, value in zip(keys, (obs, action, float(reward), bool(term), bool(cut),
+                                     next_obs, t)):
+            out[key].append(value)
+        if ended:
+            episode_returns.append(total)
+            obs, _ = env.reset()
+            t, total = 0, 0.0
+        else:
+            obs, t = next_obs, t + 1
+    return Batch(**{key: np.asarray(value) for key, value in out.items()},
+                 episode_returns=np.asarray(episode_returns, dtype=np.float64))
+"""),
 ]
 
 # ---------------------------------------------------------------------------------------------

@@ -164,6 +164,13 @@ MUTANTS = [
              "        if (terminated or truncated) and i < n_steps - 1:\n"
              "            episode_returns.append("),),
            "batch.episode_returns", "check_collect_batch"),
+    Mutant("a fall on the time limit's last step recorded as a truncation only", "collect_batch",
+           (('("terminated", terminated)', '("terminated", terminated and not truncated)'),),
+           "keep the two flags apart", "check_collect_batch"),
+    Mutant("an episode that ends on its first step is neither counted nor reset", "collect_batch",
+           (("        if terminated or truncated:\n            episode_returns.append(",
+             "        if (terminated or truncated) and t > 0:\n            episode_returns.append("),),
+           "starts from the observation env.reset() returns", "check_collect_batch"),
     # (g) the algorithm
     Mutant("policy ascends the loss (update with the wrong sign)", "vpg",
            (("loss = pg_loss(logp,", "loss = -pg_loss(logp,"),),

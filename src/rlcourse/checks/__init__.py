@@ -60,7 +60,9 @@ class Verdict:
         hidden: whether this was a hidden check.
         mistake: on failure, a stable id of what went wrong, ``"labNN.check/slug"``: the
             mistake the check recognized (``lab05.backup_pi/does_not_mask_terminal_states``),
-            ``not_done`` for the stub, ``raised_<error>`` for a crash, ``unnamed`` otherwise.
+            ``not_done`` for the stub, ``raised_<error>`` for a crash, ``unnamed`` for an answer
+            the check did not recognize, and otherwise an id from the failure's message
+            (``toolkit.failure_id``).
         borrowed: ``(helper, its check)`` pairs of the reference's helpers it was graded with
             (see :func:`run_check`).
     """
@@ -298,7 +300,7 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
         _load_all(_lab_of(name), hidden=False)
     broken: dict[str, str] = {}
     for helper, helper_check in _USES.get(name, {}).items():
-        helper_verdict = run_check(helper_check, _helper(fns[0], helper), seed=seed)
+        helper_verdict = _helper_verdict(helper_check, _helper(fns[0], helper), seed)
         if not helper_verdict.passed:
             broken[helper] = helper_check
         # A helper that passed only with references standing in for its own helpers calls
@@ -330,6 +332,39 @@ def run_check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) ->
             f" {checks_failed}")
     return Verdict(name, again.passed, f"{again.message} ({note})", again.n_cases, hidden,
                    again.mistake, tuple(broken.items()))
+
+
+_HELPER_VERDICTS: list[dict] = []  # one cache per open scope (a graded cell's checks)
+
+
+class helper_verdicts:  # noqa: N801  (a scope, like ``checks``)
+    """A scope in which a helper's verdict is computed once: the checks of one graded cell
+    (visible and hidden) that call the same helper reuse its verdict instead of rerunning its
+    check. ``with checks():`` opens one, and so does the grader for each graded cell."""
+
+    def __enter__(self) -> helper_verdicts:
+        _HELPER_VERDICTS.append({})
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        _HELPER_VERDICTS.pop()
+        return False
+
+
+def _helper_verdict(helper_check: str, fn: Callable, seed: int) -> Verdict:
+    if not _HELPER_VERDICTS:
+        return run_check(helper_check, fn, seed=seed)
+    from rlcourse.bridge import RemoteCallable
+
+    # The same helper: by name in the same kernel, or the very same function object (kept in
+    # the cache, so its id can't be reused while the scope is open).
+    who = (("kernel", id(fn.bridge), fn.name) if isinstance(fn, RemoteCallable)
+           else ("object", id(fn)))
+    cache = _HELPER_VERDICTS[-1]
+    key = (helper_check, seed, who)
+    if key not in cache:
+        cache[key] = (fn, run_check(helper_check, fn, seed=seed))
+    return cache[key][1]
 
 
 def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
@@ -378,7 +413,7 @@ def _undefined(name: str) -> Callable:
 
 
 def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
-    from rlcourse.checks.toolkit import take_named
+    from rlcourse.checks.toolkit import failure_id, take_named
 
     check_fn = _load(name, hidden)
     take_named()  # nothing named yet in this run
@@ -388,7 +423,11 @@ def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
             warnings.simplefilter("ignore")
             n_cases = check_fn(*fns, seed=seed)
     except CheckFailure as failure:
-        named = getattr(failure, "mistake", None) or take_named() or "unnamed"
+        # A mistake named by hand; else one diagnose recognized; else, where the check says
+        # it did not recognize the answer ("unnamed"), that; else an id from the message.
+        given = getattr(failure, "mistake", None)
+        named = (given if given not in (None, "unnamed") else None) or take_named() \
+            or given or failure_id(str(failure))
         return Verdict(name, False, str(failure), 0, hidden, f"{name}/{named}")
     except Exception as exc:  # a failure the check did not foresee: still a verdict
         return Verdict(
@@ -440,9 +479,11 @@ class checks:  # noqa: N801  (used as ``with checks():``, like a function)
 
     def __enter__(self) -> checks:
         _CELLS.append([])
+        _HELPER_VERDICTS.append({})
         return self
 
     def __exit__(self, exc_type, exc, tb) -> bool:
+        _HELPER_VERDICTS.pop()
         failed = _CELLS.pop()
         if exc_type is None and failed:
             raise CheckError(f"{len(failed)} check{'s' if len(failed) > 1 else ''} failed: "

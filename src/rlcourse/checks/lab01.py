@@ -483,7 +483,7 @@ def compare_tensors(got, expected, describe: str, formula: str, atol: float = 1e
         )
     if not torch.allclose(got.double(), expected.double(), atol=atol, rtol=1e-6):
         fail(f"{describe} is wrong {first_mismatch(got.detach(), expected.detach(), atol)}. "
-             f"{formula}")
+             f"{formula}", "unnamed")
 
 
 

@@ -223,7 +223,7 @@ def run_gaussian_score(gaussian_score: Callable, x: np.ndarray, mean: np.ndarray
             (want_mean * std, "score_mean is (x - mean) / sigma; it is (x - mean) / sigma^2"),
         ])
         message = message or f"score_mean is wrong {first_mismatch(got_mean, want_mean)}"
-        fail(f"{describe}: {message}. d log p / d mean = (x - mean) / sigma^2.")
+        fail(f"{describe}: {message}. d log p / d mean = (x - mean) / sigma^2.", "unnamed")
     if not close(got_log_std, want_log_std):
         message = diagnose(got_log_std, [
             (want_log_std / std, "score_log_std is d log p / d sigma, not d log p / d log_std: "
@@ -234,7 +234,7 @@ def run_gaussian_score(gaussian_score: Callable, x: np.ndarray, mean: np.ndarray
         ])
         fail(f"{describe}: "
              f"{message or 'score_log_std is wrong ' + first_mismatch(got_log_std, want_log_std)}"
-             ". d log p / d log_std = ((x - mean) / sigma)^2 - 1.")
+             ". d log p / d log_std = ((x - mean) / sigma)^2 - 1.", "unnamed")
 
 
 @register("lab02.gaussian_score")
@@ -294,7 +294,7 @@ def run_categorical_score(categorical_score: Callable, actions: np.ndarray,
                             "grad log pi(a). The estimator needs the gradient of the log"),
     ])
     fail(f"{describe}: {message or 'it is wrong ' + first_mismatch(got, want)}. "
-         "d log pi(a) / d logits = onehot(a) - softmax(logits).")
+         "d log pi(a) / d logits = onehot(a) - softmax(logits).", "unnamed")
 
 
 @register("lab02.categorical_score")
@@ -590,7 +590,7 @@ def run_step_gradient(step_gradient: Callable, threshold: float, mean: float, lo
         ], atol=1e-6, rtol=1e-5)
         message = message or f"exact is wrong {first_mismatch(exact, truth, 1e-6, 1e-5)}"
         fail(f"{describe}: {message}. With z = (c - mean) / sigma and phi the standard normal "
-             "density, d/dmean P(x > c) = phi(z) / sigma and d/dlog_std P(x > c) = phi(z) z.")
+             "density, d/dmean P(x > c) = phi(z) / sigma and d/dlog_std P(x > c) = phi(z) z.", "unnamed")
     if np.abs(estimate).max() == 0.0:
         fail(f"{describe}: estimate is exactly 0. That is what the pathwise gradient of a step "
              "gives: f is flat wherever its derivative exists, so no gradient flows through x. "
@@ -718,7 +718,7 @@ def check_surrogate_autograd(is_surrogate: Callable, label: str, mean: np.ndarra
                 "inverse"),
     ])
     fail(f"{describe}: autograd gives the gradient {got.round(5).tolist()}, but it should be "
-         f"{want.round(5).tolist()} ({what}). {message or first_mismatch(got, want)}")
+         f"{want.round(5).tolist()} ({what}). {message or first_mismatch(got, want)}", "unnamed")
 
 
 @register("lab02.is_surrogate")

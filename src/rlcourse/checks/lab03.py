@@ -137,7 +137,7 @@ def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np
     fail(f"{describe} differs from finite differences of the whole log p(tau) = log mu(s_0) + "
          f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), "
          f"{first_mismatch(got, want, 1e-6, 1e-5)}. "
-         f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}")
+         f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}", "unnamed")
 
 
 @register("lab03.trajectory_score")
@@ -184,7 +184,7 @@ def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.n
         (-want, "It has the wrong sign"),
     ])
     fail(f"{describe} should be (1/N) sum_t weights[t] grad log pi(a_t|s_t) with "
-         f"N = {batch.n_episodes}, but differs {first_mismatch(got, want)}. {hint or ''}")
+         f"N = {batch.n_episodes}, but differs {first_mismatch(got, want)}. {hint or ''}", "unnamed")
 
 
 @register("lab03.tabular_pg_estimate")
@@ -243,7 +243,7 @@ def judge_per_step(fn: Callable, args: tuple, describe: str, batch: Batch, want:
         return
     hint = diagnose(got, mistakes)
     fail(f"{describe} [{describe_boundaries(batch)}{context}] is wrong "
-         f"{first_mismatch(got, want, atol=atol)}. {hint or ''}")
+         f"{first_mismatch(got, want, atol=atol)}. {hint or ''}", "unnamed")
 
 
 @register("lab03.reward_to_go")
@@ -361,7 +361,8 @@ def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, ext
                            "biases the gradient" if batch.actions[i] != batch.actions[j] else "")
             fail(f"{describe} gives {got[j]:.4g} at step {j} and {got[i]:.4g} at step {i}, which "
                  f"share {key_name} = {k}; b must take one value per {key_name}.{action_note}. "
-                 f"Average the returns of every step with that {key_name}")
+                 f"Average the returns of every step with that {key_name}",
+                 f"not_one_value_per_{key_name}")
     pair = key * 10 + np.asarray(batch.actions)
     want, pair_means = oracle("lab03.group_means", key, pair, returns)
     if not close(got, want):
@@ -372,7 +373,7 @@ def run_baseline(fn: Callable, name: str, batch: Batch, returns: np.ndarray, ext
                          "baseline must not depend on the action"),
         ])
         fail(f"{describe}: entry t should be the mean of returns over the steps with the same "
-             f"{key_name}, {first_mismatch(got, want)}. {hint or ''}")
+             f"{key_name}, {first_mismatch(got, want)}. {hint or ''}", "unnamed")
     return got
 
 
@@ -598,15 +599,20 @@ def run_collect_batch(collect_batch: Callable, env_id: str, env_kwargs: dict, po
             if bool(fields["terminated"][i]) != bool(terminated):
                 fail(f"{where}: batch.terminated[{i}] is {bool(fields['terminated'][i])}, but the "
                      f"env returned terminated={terminated} (truncated={truncated}): keep the two "
-                     "flags apart, as step returns them")
-            if bool(fields["truncated"][i]) != bool(truncated or cut):
+                     "flags apart, as step returns them", "terminated_is_not_the_envs")
+            # A step that terminated may keep the env's truncated flag (both True when the
+            # time limit ends on a fall) or drop it, as lab 01's rollout does: it ends either way.
+            expect_truncated = bool(truncated or cut)
+            if terminated and truncated and not fields["truncated"][i]:
+                expect_truncated = False
+            if bool(fields["truncated"][i]) != expect_truncated:
                 if cut:
                     fail(f"{where}: the batch ends here in the middle of an episode, so "
                          f"batch.truncated[{i}] must be True: the last step of a batch must end "
                          "an episode")
                 fail(f"{where}: batch.truncated[{i}] is {bool(fields['truncated'][i])}, but the "
                      f"env returned truncated={truncated} (terminated={terminated}): keep the "
-                     "two flags apart, as step returns them")
+                     "two flags apart, as step returns them", "truncated_is_not_the_envs")
             if not np.allclose(fields["next_obs"][i], next_obs, atol=1e-6):
                 ended = terminated or truncated
                 fail(f"{where}: batch.next_obs[{i}] is not the observation env.step returned"
@@ -638,13 +644,20 @@ def check_collect_batch(collect_batch: Callable, *, seed: int = 0) -> int:
     # A short time limit gives both truncations and terminations; 97 steps cut an episode.
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 20},
                       HashPolicy(n_actions=2), 97, 40 + seed)
-    # An episode that ends exactly at the last step is not cut.
+    # A batch of one step: the episode goes on, so the batch cuts it there.
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 10},
                       HashPolicy(n_actions=2), 1, 41 + seed)
     # The pole falls on the batch's very last step: terminated there, and not also cut.
     fall = steps_to_fall(HashPolicy(n_actions=2), 42 + seed)
     run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, 42 + seed)
-    return 3
+    # The pole falls on the step the time limit ends: the env says terminated and truncated
+    # at once (either truncated flag is accepted there); then a new episode starts.
+    run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": fall},
+                      HashPolicy(n_actions=2), fall + 7, 42 + seed)
+    # A hole left of the start, where the policy steps: every episode ends on its first step.
+    run_collect_batch(collect_batch, "FrozenLake-v1", {"desc": ["HS", "FG"], "is_slippery": False},
+                      HashPolicy(n_actions=4), 4 + seed % 3, 43 + seed)
+    return 5
 
 
 def steps_to_fall(policy: HashPolicy, seed: int) -> int:

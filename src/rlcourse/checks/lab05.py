@@ -182,7 +182,7 @@ def expect_close(got: np.ndarray, expected: np.ndarray, describe: str, formula: 
     rounding = (f" (they differ by {gap:.1g}, the rounding of float32: compute in float64, as "
                 "the inputs are)" if gap < 1e-6 * max(1.0, abs(float(expected[index]))) else "")
     fail(f"{describe}{_where(index)} is {got[index]:.6g}, expected {expected[index]:.6g}"
-         f"{rounding}. {formula}")
+         f"{rounding}. {formula}", "float32_rounding" if rounding else "unnamed")
 
 
 def expect_unchanged(before: np.ndarray, after: np.ndarray, describe: str, name: str) -> None:

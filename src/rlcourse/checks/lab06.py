@@ -833,20 +833,47 @@ def _lake_model(env):
     return _LAKE_MODELS[key]
 
 
+def q_learning_cases(seed: int) -> list[LoopCase]:
+    """The runs of ``check_q_learning`` that are replayed. Together they meet, at every seed,
+    terminations on an episode's first step and on the step the time limit ends, and plain
+    truncations (``tests/test_checks_lab06.py`` counts them)."""
+    s = 3 + 7 * seed
+    return [
+        # A short time limit: many truncations, some terminations (holes, goal), some of them
+        # on the limit's last step.
+        LoopCase("FrozenLake-v1", {"max_episode_steps": 4}, 1500, 0.9, 0.7,
+                 uniform_behaviour, "uniform_random", s, state_rewards=True),
+        # Terminations into states whose Q is not 0, some on the first step, and truncations,
+        # with an exploring policy.
+        LoopCase("CliffWalking-v1", {"max_episode_steps": 15}, 1500, 0.95, 0.6,
+                 make_epsilon_greedy(0.3), "epsilon_greedy(0.3)", s + 1, end_probability=0.1),
+    ]
+
+
+def sarsa_cases(seed: int) -> list[LoopCase]:
+    """The runs of ``check_sarsa`` that are replayed, with the same corners as
+    :func:`q_learning_cases`."""
+    s = 5 + 11 * seed
+    return [
+        # Frequent truncations: a' must still be drawn and bootstrapped from.
+        LoopCase("CliffWalking-v1", {"max_episode_steps": 10}, 1500, 0.95, 0.7,
+                 make_epsilon_greedy(0.3), "epsilon_greedy(0.3)", s, end_probability=0.05),
+        LoopCase("FrozenLake-v1", {"max_episode_steps": 4}, 1500, 0.9, 0.6,
+                 make_epsilon_greedy(0.5), "epsilon_greedy(0.5)", s + 1, state_rewards=True),
+    ]
+
+
 @register("lab06.q_learning", uses={"q_learning_update": "lab06.q_learning_update"})
 def check_q_learning(q_learning: Callable, *, seed: int = 0) -> int:
     """q_learning(env, n_steps, gamma, step_size, behaviour, seed) -> TDResult."""
     s = 3 + 7 * seed
     n = 0
-    # A short time limit: many truncations, some terminations (holes, goal).
-    case = LoopCase("FrozenLake-v1", {"max_episode_steps": 4}, 1500, 0.9, 0.7,
-                    uniform_behaviour, "uniform_random", s, state_rewards=True)
-    check_replay(q_learning, case, sarsa=False)
-    n += 1
-    # Terminations into states whose Q is not 0, and truncations, with an exploring policy.
-    case = LoopCase("CliffWalking-v1", {"max_episode_steps": 15}, 1500, 0.95, 0.6,
-                    make_epsilon_greedy(0.3), "epsilon_greedy(0.3)", s + 1, end_probability=0.1)
-    check_replay(q_learning, case, sarsa=False)
+    for case in q_learning_cases(seed):
+        check_replay(q_learning, case, sarsa=False)
+        n += 1
+    # A run of one step, which ends in the middle of an episode.
+    check_replay(q_learning, LoopCase("CliffWalking-v1", {}, 1, 0.9, 0.7, uniform_behaviour,
+                                      "uniform_random", s), sarsa=False)
     n += 1
     check_reproducible(q_learning, LoopCase("FrozenLake-v1", {}, 300, 0.9, 0.7, uniform_behaviour,
                                             "uniform_random", s), sarsa=False)
@@ -931,14 +958,12 @@ def check_sarsa(sarsa: Callable, *, seed: int = 0) -> int:
     """sarsa(env, n_steps, gamma, step_size, policy, seed) -> TDResult."""
     s = 5 + 11 * seed
     n = 0
-    # Frequent truncations: a' must still be drawn and bootstrapped from.
-    case = LoopCase("CliffWalking-v1", {"max_episode_steps": 10}, 1500, 0.95, 0.7,
-                    make_epsilon_greedy(0.3), "epsilon_greedy(0.3)", s, end_probability=0.05)
-    check_replay(sarsa, case, sarsa=True)
-    n += 1
-    case = LoopCase("FrozenLake-v1", {"max_episode_steps": 4}, 1500, 0.9, 0.6,
-                    make_epsilon_greedy(0.5), "epsilon_greedy(0.5)", s + 1, state_rewards=True)
-    check_replay(sarsa, case, sarsa=True)
+    for case in sarsa_cases(seed):
+        check_replay(sarsa, case, sarsa=True)
+        n += 1
+    # Episodes of one step each, every one truncated: a' is drawn after every step.
+    check_replay(sarsa, LoopCase("FrozenLake-v1", {"max_episode_steps": 1}, 3, 0.9, 0.7,
+                                 make_epsilon_greedy(0.3), "epsilon_greedy(0.3)", s), sarsa=True)
     n += 1
     check_reproducible(sarsa, LoopCase("FrozenLake-v1", {}, 300, 0.9, 0.7,
                                        make_epsilon_greedy(0.5), "epsilon_greedy(0.5)", s),

@@ -160,13 +160,58 @@ def mistake_id(message: str) -> str:
     ``"does_not_mask_terminal_states"``."""
     words: list[str] = []
     for clause in re.split(r"[:;,.(]", message.lower()):
-        words += [w for w in re.findall(r"[a-z0-9_]+", clause) if w not in _FILLER]
+        words += [w for w in re.findall(r"[a-z0-9_]+", clause)
+                  if w not in _FILLER and not w.isdigit()]
         if len(words) >= 3:
             break
     return "_".join(words[:7]) or "unnamed"
 
 
 _FILLER = {"it", "its", "the", "a", "an", "you", "your", "that", "this", "is", "was"}
+
+
+def _past_brackets(text: str, i: int, more: str | None = None) -> int:
+    """The index just past the balanced brackets opening at ``text[i]`` (and past further
+    groups matched by the pattern ``more``)."""
+    depth = 0
+    while i < len(text):
+        if text[i] in "([{":
+            depth += 1
+        elif text[i] in ")]}":
+            depth -= 1
+        i += 1
+        if depth == 0:
+            follow = re.match(more, text[i:]) if more else None
+            if follow is None:
+                return i
+            i += follow.end()
+    return i
+
+
+def failure_id(message: str) -> str:
+    """An id for a failure the check did not name by hand: the opening words of what the
+    message says is wrong, after the call it describes.
+
+    ``"rollout(CartPole-v1, ..., seed=3): obs has 50 rows for 50 steps; ..."`` gives
+    ``"obs_has_rows_for_steps"``. Numbers are left out, so the same mistake gets the same id
+    at every seed and on every input; so is the call's text, which changes with its inputs.
+    """
+    text = message.strip()
+    head = re.match(r"[A-Za-z_][\w]*", text)
+    if head and text[head.end():head.end() + 1] in ("(", "["):
+        text = text[_past_brackets(text, head.end(), r"\.[A-Za-z_]\w*(?=[(\[])|(?=[(\[])"):]
+    text = re.sub(r"^\s*(,\s*step\s+\d+)?\s*", "", text)
+    # The setting the call ran in: "on FrozenLake-v1 (max_episode_steps=4, ...)", or a
+    # clause "with f(theta) = ...:" or "at theta = theta_old:" before what went wrong.
+    setting = re.match(r"on [\w.-]+ ?", text)
+    if setting:
+        start = setting.end()
+        text = text[_past_brackets(text, start) if text[start:start + 1] == "(" else start:]
+    elif re.match(r"(with|at) ", text) and ": " in text.split(";")[0]:
+        text = text.split(": ", 1)[1]
+    text = re.sub(r"^\s*:?\s*", "", text)
+    text = re.sub(r"`[^`]*`|'[^']*'|\[[^\]]*\]|\d+(\.\d+)?(e-?\d+)?", " ", text)
+    return mistake_id(text)
 _PENDING: list[str] = []  # the mistake the last diagnose named, for the verdict's id
 
 
@@ -198,7 +243,7 @@ def judge(got, expected, describe: str, mistakes: list[tuple[np.ndarray, str]] =
     if named:
         fail(f"{describe}: {named}", take_named())
     fail(f"{describe} is wrong {first_mismatch(got, expected, atol, rtol)}" +
-         (f". {formula}" if formula else ""))
+         (f". {formula}" if formula else ""), "unnamed")
 
 
 # ---------------------------------------------------------------------------------------------

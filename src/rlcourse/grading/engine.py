@@ -429,7 +429,7 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
         per graded cell, see :class:`TestResult`), ``problems``, ``flags``, ``isolation``,
         ``error`` (None, or why nothing could be graded), ``sha256`` and ``seconds``.
     """
-    from rlcourse.checks import run_check
+    from rlcourse.checks import helper_verdicts, run_check
 
     started = time.monotonic()
     lab = find_lab(lab, root)
@@ -519,24 +519,25 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
                 bridge = KernelBridge(kernel, limits.cell_seconds, deadline,
                                       limits.notebook_seconds)
                 messages, hidden_failed, passed, mistakes = [], False, True, []
-                for c in checks:
-                    fns = [RemoteCallable(bridge, name=a) for a in c.args]
-                    verdict = run_check(c.name, *fns, seed=c.seed, hidden=c.hidden)
-                    if verdict.passed:
-                        if not c.hidden:
-                            messages.append(f"\u2714 {c.name}: {verdict.message}")
-                        continue
-                    passed = False
-                    mistakes.append(verdict.mistake or f"{c.name}/unnamed")
-                    if c.hidden:
-                        hidden_failed = True
-                        # Say why only when the reason gives nothing of the checks away.
-                        why = f" ({bridge.broken})" if bridge.broken else ""
-                        messages.append(_cap(f"\u2718 {c.name}: hidden checks failed{why}"))
-                    else:
-                        messages.append(_cap(f"\u2718 {c.name}: {verdict.message}"))
-                    if bridge.broken:
-                        break
+                with helper_verdicts():  # a helper's verdict is computed once per cell
+                    for c in checks:
+                        fns = [RemoteCallable(bridge, name=a) for a in c.args]
+                        verdict = run_check(c.name, *fns, seed=c.seed, hidden=c.hidden)
+                        if verdict.passed:
+                            if not c.hidden:
+                                messages.append(f"\u2714 {c.name}: {verdict.message}")
+                            continue
+                        passed = False
+                        mistakes.append(verdict.mistake or f"{c.name}/unnamed")
+                        if c.hidden:
+                            hidden_failed = True
+                            # Say why only when the reason gives nothing of the checks away.
+                            why = f" ({bridge.broken})" if bridge.broken else ""
+                            messages.append(_cap(f"\u2718 {c.name}: hidden checks failed{why}"))
+                        else:
+                            messages.append(_cap(f"\u2718 {c.name}: {verdict.message}"))
+                        if bridge.broken:
+                            break
                 if bridge.broken:
                     _restart(kernel, ran, deadline)
                 result["tests"].append(asdict(TestResult(
