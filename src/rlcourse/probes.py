@@ -959,3 +959,229 @@ class RecordedLoop(Portable):
         finally:
             env.close()
         return {"result": result, "events": events}
+
+
+# ---------------------------------------------------------------------------------------------
+# Lab 04: the course's policies built in the kernel, a linear operator and a trust-region
+# problem that record what they were asked, and vector envs whose episodes end on a script
+# ---------------------------------------------------------------------------------------------
+
+
+def course_policy(kind: str, obs_dim: int, out_dim: int, hidden: tuple = (8,), seed: int = 0,
+                  init_log_std: float = -0.5):
+    """Lab 01's ``CategoricalPolicy`` (``kind="categorical"``) or ``GaussianPolicy``
+    (``"gaussian"``), seeded: the grader and the kernel build the very same network."""
+    from rlcourse.reference.lab01_mdps import CategoricalPolicy, GaussianPolicy
+
+    if kind == "categorical":
+        return CategoricalPolicy(int(obs_dim), int(out_dim), tuple(hidden), seed=int(seed))
+    return GaussianPolicy(int(obs_dim), int(out_dim), tuple(hidden),
+                          init_log_std=float(init_log_std), seed=int(seed))
+
+
+def course_value(obs_dim: int, hidden: tuple = (8,), seed: int = 0):
+    """A value network ``obs_dim -> hidden -> 1`` (lab 01's ``mlp``), seeded the same way."""
+    import torch
+
+    from rlcourse.reference.lab01_mdps import mlp
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed) + 10_000)
+        return mlp([int(obs_dim), *tuple(hidden), 1])
+
+
+OLD_DISTRIBUTION = "<the policy's distribution on obs, before the call>"
+
+
+class WithPolicy(Portable):
+    """``fn(policy, *args)`` for each ``args`` in ``calls``, one course policy built in the
+    kernel from ``spec`` (:func:`course_policy`'s arguments) and kept across the calls; with
+    ``value`` (:func:`course_value`'s arguments), ``fn(policy, value_net, *args)``.
+
+    An argument equal to :data:`OLD_DISTRIBUTION` is replaced by ``policy.distribution(obs)``
+    under ``no_grad``, with ``obs`` the call's first argument. Answers ``{"results": each
+    answer (tensors detached), "attached": whether each tensor answer (or the first item of a
+    tuple answer) still had a graph, "reaches": for such a 0-d loss, whether its gradient
+    reaches each network, "params": the flat parameters after each call, "grads": whether any
+    parameter's .grad was set}``.
+    """
+
+    def __init__(self, fn: Callable, spec: dict, calls: list, value: dict | None = None):
+        self.fn, self.spec, self.calls = fn, dict(spec), [tuple(c) for c in calls]
+        self.value = None if value is None else dict(value)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "spec": self.spec, "calls": self.calls, "value": self.value}
+
+    def run(self) -> dict:
+        import torch
+
+        policy = course_policy(**self.spec)
+        value_net = None if self.value is None else course_value(**self.value)
+        nets = (policy,) if value_net is None else (policy, value_net)
+        results, attached, params, reaches = [], [], [], []
+        for args in self.calls:
+            if OLD_DISTRIBUTION in [a for a in args if isinstance(a, str)]:
+                with torch.no_grad():
+                    old = policy.distribution(args[0])
+                args = tuple(old if isinstance(a, str) and a == OLD_DISTRIBUTION else a
+                             for a in args)
+            answer = self.fn(*nets, *args)
+            loss = answer[0] if isinstance(answer, (tuple, list)) and answer else answer
+            attached.append(isinstance(loss, torch.Tensor) and loss.requires_grad)
+            # Which networks a returned loss reaches, by autograd.
+            reach = []
+            if isinstance(loss, torch.Tensor) and loss.requires_grad and loss.numel() == 1:
+                for net in nets:
+                    grads = torch.autograd.grad(loss, list(net.parameters()), retain_graph=True,
+                                                allow_unused=True)
+                    reach.append(any(g is not None and bool(g.abs().sum() > 0) for g in grads))
+            reaches.append(reach)
+            if isinstance(answer, (tuple, list)):
+                answer = type(answer)(a.detach() if isinstance(a, torch.Tensor) else a
+                                      for a in answer)
+            results.append(answer.detach() if isinstance(answer, torch.Tensor) else answer)
+            params.append(torch.cat([p.detach().reshape(-1) for p in policy.parameters()]))
+        grads = any(p.grad is not None for p in policy.parameters())
+        return {"results": results, "attached": attached, "params": params, "grads": grads,
+                "reaches": reaches}
+
+
+class MatrixProduct(Portable):
+    """``v -> A v`` for a fixed matrix ``A``, in ``v``'s dtype, counting the products."""
+
+    sync = ("n_calls",)
+
+    def __init__(self, matrix):
+        self.matrix = np.asarray(matrix, dtype=np.float64).tolist()
+        self.n_calls = 0
+
+    def portable_args(self) -> dict:
+        return {"matrix": self.matrix}
+
+    def __call__(self, v):
+        import torch
+
+        self.n_calls += 1
+        if not isinstance(v, torch.Tensor) or v.ndim != 1 or v.shape[0] != len(self.matrix):
+            fail(f"Avp(v) takes a 1-D tensor of shape ({len(self.matrix)},), got "
+                 f"{getattr(v, 'shape', type(v).__name__)}")
+        return torch.as_tensor(self.matrix, dtype=v.dtype) @ v.detach()
+
+
+class QuadraticTrustProblem(Portable):
+    """``evaluate(theta) -> (improvement, kl)`` of a problem with known answers:
+    ``improvement = g.d - d.H d / 2`` and ``kl = d.F d / 2`` with ``d = theta - theta0``.
+    Every ``theta`` it is asked about is kept in ``tried``."""
+
+    sync = ("tried",)
+
+    def __init__(self, theta0, g, h, f):
+        self.theta0 = np.asarray(theta0, dtype=np.float64).tolist()
+        self.g = np.asarray(g, dtype=np.float64).tolist()
+        self.h = np.asarray(h, dtype=np.float64).tolist()
+        self.f = np.asarray(f, dtype=np.float64).tolist()
+        self.tried: list = []
+
+    def portable_args(self) -> dict:
+        return {"theta0": self.theta0, "g": self.g, "h": self.h, "f": self.f}
+
+    def values(self, theta) -> tuple[float, float]:
+        d = np.asarray(theta, dtype=np.float64) - np.asarray(self.theta0)
+        g, h, f = (np.asarray(x) for x in (self.g, self.h, self.f))
+        return float(g @ d - 0.5 * d @ h @ d), float(0.5 * d @ f @ d)
+
+    def __call__(self, theta):
+        if _is_torch(theta):
+            theta = theta.detach().cpu().numpy()
+        theta = np.asarray(theta, dtype=np.float64)
+        self.tried.append(theta.ravel().tolist())
+        return self.values(theta)
+
+
+class ScriptedEnv(gym.Env):
+    """An env whose episodes last and end as a script says, with observations and rewards
+    anyone can recompute: episode ``k`` of sub-env ``index`` lasts ``script[k][0]`` steps and
+    ends ``"terminated"``, ``"truncated"`` or ``"both"`` (past the script, 1000 steps then
+    truncated). The observation at step ``t`` is ``[sin(0.7 t + i), cos(0.3 k + i), 0.1 t]``
+    (``i`` the index) and the reward ``obs[0] + 0.25 * sum(action)``, paid on arrival."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, index: int, script: list, discrete: bool):
+        self.index, self.script, self.discrete = int(index), [tuple(s) for s in script], discrete
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
+        self.action_space = (gym.spaces.Discrete(3) if discrete
+                             else gym.spaces.Box(-1.0, 1.0, (2,), np.float32))
+        self.episode, self.t = -1, 0
+
+    def observe(self, episode: int, t: int) -> np.ndarray:
+        i = self.index
+        return np.array([math.sin(0.7 * t + i), math.cos(0.3 * episode + i), 0.1 * t],
+                        dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.episode, self.t = self.episode + 1, 0
+        return self.observe(self.episode, 0), {}
+
+    def step(self, action):
+        length, ending = (self.script[self.episode] if self.episode < len(self.script)
+                          else (1000, "truncated"))
+        self.t += 1
+        obs = self.observe(self.episode, self.t)
+        reward = float(obs[0]) + 0.25 * float(np.sum(action))
+        done = self.t >= length
+        return (obs, reward, done and ending in ("terminated", "both"),
+                done and ending in ("truncated", "both"), {})
+
+
+class VectorRollout(Portable):
+    """``fn(envs, policy, value_net, n_steps, None, None, seed)`` on a ``SyncVectorEnv`` of
+    :class:`ScriptedEnv` (gymnasium's default ``NEXT_STEP`` autoreset), with a course policy
+    and value network built in the kernel (:func:`course_policy`, :func:`course_value`).
+
+    Answers ``{"result": fn's answer, "events": one entry per call of envs.step: the actions
+    it was given, which sub-envs it reset instead of stepping, and what it returned}``.
+    """
+
+    def __init__(self, fn: Callable, scripts: list, discrete: bool, n_steps: int, seed: int,
+                 hidden: tuple = (8,)):
+        self.fn, self.scripts = fn, [[tuple(s) for s in script] for script in scripts]
+        self.discrete, self.n_steps, self.seed = bool(discrete), int(n_steps), int(seed)
+        self.hidden = tuple(int(h) for h in hidden)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "scripts": self.scripts, "discrete": self.discrete,
+                "n_steps": self.n_steps, "seed": self.seed, "hidden": self.hidden}
+
+    def run(self) -> dict:
+        from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+        events: list = []
+
+        class Logged(SyncVectorEnv):
+            def step(self, actions):
+                resetting = np.asarray(self._autoreset_envs, dtype=bool).copy()
+                obs, rewards, terminated, truncated, info = super().step(actions)
+                events.append({"actions": np.array(actions, copy=True),
+                               "resetting": resetting, "obs": np.array(obs, copy=True),
+                               "rewards": np.array(rewards, dtype=np.float64),
+                               "terminated": np.array(terminated), "truncated":
+                               np.array(truncated)})
+                return obs, rewards, terminated, truncated, info
+
+        def maker(i):
+            return lambda: ScriptedEnv(i, self.scripts[i], self.discrete)
+
+        envs = Logged([maker(i) for i in range(len(self.scripts))],
+                      autoreset_mode=AutoresetMode.NEXT_STEP)
+        out = 3 if self.discrete else 2
+        policy = course_policy("categorical" if self.discrete else "gaussian", 3, out,
+                               self.hidden, self.seed)
+        value_net = course_value(3, self.hidden, self.seed)
+        try:
+            result = self.fn(envs, policy, value_net, self.n_steps, None, None, self.seed)
+        finally:
+            envs.close()
+        return {"result": result, "events": events}
