@@ -133,6 +133,8 @@ def run(args) -> None:
         if seed in args.peer_seeds:
             jobs.append(("sb3", run_peer))
         for impl, job in jobs:
+            if impl not in args.impls:
+                continue
             load = os.getloadavg()[0]
             record = {"algo": args.algo, "env": env_id, "impl": impl, "seed": seed,
                       "load_at_start": load, **job(args.algo, env_id, args.steps, seed)}
@@ -175,6 +177,8 @@ def main() -> None:
     p.add_argument("--peer-seeds", type=int, nargs="*", default=[0, 1])
     p.add_argument("--steps", type=int, default=1_000_000)
     p.add_argument("--out", default="trust_regions_runs.jsonl")
+    p.add_argument("--impls", nargs="+", default=["ours", "sb3"], choices=["ours", "sb3"],
+                   help="run only these (to spread one comparison over several processes)")
     p.set_defaults(fn=run)
     r = sub.add_parser("report")
     r.add_argument("file")
