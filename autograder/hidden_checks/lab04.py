@@ -17,9 +17,9 @@ import numpy as np
 from rlcourse.checks import call, register
 from rlcourse.checks.lab04 import (
     POLICY_SPECS,
-    as_values,
     _categorical_case,
     _gaussian_case,
+    as_values,
     collect_scripts,
     explicit_fisher,
     run_cg,
@@ -46,12 +46,18 @@ from rlcourse.probes import course_policy, course_value
 
 @oracle_def("lab04.kl_estimators")
 def kl_estimators(log_ratio):
-    """``(k1, k3, k3's known mistakes)`` for per-sample log-ratios."""
+    """``(k1, k3, k1's known mistakes, k3's known mistakes)`` for per-sample log-ratios."""
     import torch
 
     x = log_ratio.double()
     k1 = (-x).numpy()
     k3 = (torch.expm1(x) - x).numpy()
+    mistakes1 = [
+        (x.numpy(), "k1 has the wrong sign: k1 = -log r = log pi_old(a) - log pi_new(a), whose "
+                    "mean over actions a ~ pi_old is KL(old || new)"),
+        (torch.expm1(x).numpy(), "that is r - 1, the control variate of k3, whose mean under "
+                                 "pi_old is 0; k1 = -log r"),
+    ]
     mistakes = [
         (k1, "that is k1 = -log r; k3 adds r - 1, which has mean 0 under pi_old and makes "
              "every sample >= 0"),
@@ -61,12 +67,14 @@ def kl_estimators(log_ratio):
         ((0.5 * x**2).numpy(), "that is k2 = (log r)^2 / 2, which is biased; k3 is "
                                "(r - 1) - log r"),
     ]
-    # exp(x) - 1 loses a log-ratio of 1e-9 to cancellation; expm1 keeps it.
+    # exp(x) - 1 loses a log-ratio of 1e-9 to cancellation; expm1 keeps it. Only the entries
+    # near r = 1 show it, and only relative to their size (k3 ~ x^2 / 2 there).
     cancelled = (torch.exp(x) - 1 - x).numpy()
-    if not np.allclose(cancelled, k3, atol=1e-15, rtol=1e-9):
+    tiny = np.abs(x.numpy()) < 1e-6
+    if not np.allclose(cancelled[tiny], k3[tiny], atol=1e-30, rtol=1e-6):
         mistakes.append((cancelled, "r - 1 computed as exp(log_ratio) - 1 cancels when r is "
                                     "near 1: use torch.expm1(log_ratio)"))
-    return k1, k3, mistakes
+    return k1, k3, mistakes1, mistakes
 
 
 def _cg(matrix: np.ndarray, b: np.ndarray, n_iters: int, tol: float, swap: bool = False,
@@ -160,7 +168,16 @@ def trpo_step_oracle(spec, obs, actions, advantages, max_kl, damping, coef, max_
         (search(2 * max_kl / (s @ a @ s) * s), "beta has no square root: the step beta s "
                                                "reaches KL delta when beta = sqrt(2 delta / "
                                                "s.F s)"),
-        (theta0 + beta * s, "it takes the full step without the line search"),
+        (theta0 + beta * s, "it takes the full step without the line search: beta s reaches "
+                            "KL max_kl only under the quadratic model, so try it and shrink it "
+                            "until the true KL is within max_kl and the surrogate improves"),
+        (search(math.sqrt(max_kl / (s @ a @ s)) * s), "beta leaves out the factor 2: the "
+                                                       "quadratic model of the KL is "
+                                                       "s.F s / 2, so beta = sqrt(2 max_kl / "
+                                                       "s.F s)"),
+        (theta0, "it takes no step, although TRPO's step along s = (F + damping I)^-1 g "
+                 "qualifies here: a step of the wrong sign (-s) makes the surrogate worse at "
+                 "every try, so the line search rejects them all"),
         (search(math.sqrt(2 * max_kl / (g @ a @ g)) * g), "it steps along the plain gradient "
                                                           "g: the direction is s = F^-1 g, "
                                                           "from conjugate gradient"),
@@ -188,6 +205,8 @@ def ppo_loss_oracle(logp, logp_old, advantages, clip):
          "past the clip in the direction the advantage rewards"),
         (float(-torch.minimum(ratio * a, ratio * torch.clamp(a, -clip, clip)).mean()),
          "it clips the advantage; clip the ratio r to [1 - clip, 1 + clip]"),
+        (float(-torch.minimum(ratio * a, ratio * torch.clamp(a, 1 - clip, 1 + clip)).mean()),
+         "it clips the advantage; clip the ratio r to [1 - clip, 1 + clip], then multiply by A"),
         (float(-torch.minimum(ratio * a, ratio.clamp(1 - clip, 1 + clip)).mean()),
          "the clipped term is clip(r) alone; it is clip(r) * A"),
         (float(torch.minimum(ratio * a, clipped * a).mean()), "it has the wrong sign: "
@@ -238,6 +257,46 @@ def ppo_objective_oracle(spec, value, minibatch, clip, vf_coef, ent_coef):
     return want, [(m, text) for m, text in mistakes if not math.isclose(m, want, rel_tol=1e-9)]
 
 
+@oracle_def("lab04.ppo_info")
+def ppo_info_oracle(spec, minibatch, clip):
+    """What ``ppo_objective`` logs on one minibatch with the course's policy: the log-ratios,
+    the mean k3 estimate, the share of ratios past the clip (as a range: ratios within 1e-5 of
+    the clip's edge may count either way in float32), and what known mistakes log."""
+    import torch
+
+    policy = course_policy(**spec)
+    with torch.no_grad():
+        logp = policy.distribution(minibatch["obs"]).log_prob(minibatch["actions"]).double()
+    log_ratio = logp - minibatch["logp_old"].double()
+    approx_kl = float((torch.expm1(log_ratio) - log_ratio).mean())
+    kl_mistakes = [
+        (float((-log_ratio).mean()), "that is the mean k1 = -log r, whose samples are negative "
+                                     "about half the time; log the mean k3 = (r - 1) - log r, "
+                                     "every sample of which is >= 0"),
+        (float((torch.expm1(-log_ratio) + log_ratio).mean()), "it uses r = pi_old / pi_new; "
+                                                              "r = exp(logp - logp_old)"),
+        (float((0.5 * log_ratio**2).mean()), "that is the mean k2 = (log r)^2 / 2; log the mean "
+                                             "k3 = (r - 1) - log r"),
+    ]
+    off = torch.expm1(log_ratio).abs() - clip
+    sure, edge = int((off > 1e-5).sum()), int((off.abs() <= 1e-5).sum())
+    size = log_ratio.numel()
+    fraction = (sure / size, (sure + edge) / size)
+    fraction_mistakes = [
+        (float((log_ratio.abs() > clip).double().mean()), "it compares |log r| with clip; count "
+                                                          "the ratios r outside [1 - clip, "
+                                                          "1 + clip]"),
+        (1 - sure / size, "it is the share of ratios inside the clip range; log the share "
+                          "outside it"),
+    ]
+    return {"log_ratio": log_ratio.numpy(), "approx_kl": approx_kl,
+            "approx_kl_mistakes": [(m, t) for m, t in kl_mistakes
+                                   if not math.isclose(m, approx_kl, rel_tol=1e-3)],
+            "clip_fraction": fraction,
+            "clip_fraction_mistakes": [(m, t) for m, t in fraction_mistakes
+                                       if not fraction[0] - 1e-9 <= m <= fraction[1] + 1e-9]}
+
+
 # ---------------------------------------------------------------------------------------------
 # Hidden cases
 # ---------------------------------------------------------------------------------------------
@@ -274,7 +333,7 @@ def hidden_kl_estimators(kl_k1, kl_k3, *, seed: int = 0) -> int:
 
     rng = np.random.default_rng(1420 + seed)
     log_ratio = torch.tensor(rng.normal(scale=2.0, size=50))
-    k1, k3, _ = kl_estimators(log_ratio)
+    k1, k3, _, _ = kl_estimators(log_ratio)
     for fn, name, want in ((kl_k1, "kl_k1", k1), (kl_k3, "kl_k3", k3)):
         describe = f"{name}(log_ratio of shape (50,))"
         got = as_values(call(fn, log_ratio.clone(), describe=describe), describe, (50,))

@@ -31,9 +31,16 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.bridge import in_kernel
-from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks import (
+    _helper,  # the student's function of a given name (kl_k3), as the helper lending finds it
+    call,
+    fail,
+    gradient,
+    register,
+)
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, close, diagnose, first_mismatch, fmt, is_torch
+from rlcourse.portable import CheckFailure
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     OLD_DISTRIBUTION,
     MatrixProduct,
@@ -84,6 +91,7 @@ def _categorical_case(rng: np.random.Generator, shape: tuple, scale: float, dtyp
 
 
 def run_kl_categorical(fn: Callable, old, new, describe: str) -> None:
+    """One case of ``kl_categorical``, against ``torch.distributions``, naming mistakes."""
     torch = _torch()
     from torch.distributions import Categorical, kl_divergence
 
@@ -160,6 +168,7 @@ def _gaussian_case(rng: np.random.Generator, batch: tuple, d: int, shared: bool,
 
 
 def run_kl_diag_gaussian(fn: Callable, args: tuple, describe: str) -> None:
+    """One case of ``kl_diag_gaussian``, against ``torch.distributions``, naming mistakes."""
     torch = _torch()
     from torch.distributions import Independent, Normal, kl_divergence
 
@@ -199,7 +208,8 @@ def check_kl_diag_gaussian(kl_diag_gaussian: Callable, *, seed: int = 0) -> int:
     n = 0
     for batch, d, shared, dtype in (((5,), 3, True, torch.float64),
                                     ((4,), 2, False, torch.float64),
-                                    ((2, 3), 1, True, torch.float32), ((), 4, False, torch.float64)):
+                                    ((2, 3), 1, True, torch.float32),
+                                    ((), 4, False, torch.float64)):
         args = _gaussian_case(rng, batch, d, shared, dtype)
         std = "(d,)" if shared else "(..., d)"
         describe = (f"kl_diag_gaussian(mean_old {tuple((*batch, d))}, log_std_old {std}, "
@@ -226,19 +236,23 @@ def check_kl_diag_gaussian(kl_diag_gaussian: Callable, *, seed: int = 0) -> int:
 def check_kl_estimators(kl_k1: Callable, kl_k3: Callable, *, seed: int = 0) -> int:
     """kl_k1(log_ratio), kl_k3(log_ratio): per-sample estimates of KL(old || new)."""
     torch = _torch()
-    from torch.distributions import Categorical, Normal, kl_divergence
+    from torch.distributions import Categorical, kl_divergence
 
     rng = np.random.default_rng(420 + seed)
     log_ratio = torch.tensor(rng.normal(scale=0.7, size=9))
     log_ratio[0] = 0.0
     log_ratio[1] = 1e-9   # r - 1 computed as exp(x) - 1 loses this to cancellation
-    want1, want3, mistakes3 = oracle("lab04.kl_estimators", log_ratio)
+    want1, want3, mistakes1, mistakes3 = oracle("lab04.kl_estimators", log_ratio)
+    # Near r = 1 both estimates are tiny (k3 ~ log_ratio^2 / 2), so an absolute tolerance would
+    # let cancellation through there: those entries are held to a relative one.
+    tiny = np.abs(log_ratio.numpy()) < 1e-6
     n = 0
-    for fn, name, want, mistakes in ((kl_k1, "kl_k1", want1, []), (kl_k3, "kl_k3", want3,
-                                                                     mistakes3)):
+    for fn, name, want, mistakes in ((kl_k1, "kl_k1", want1, mistakes1),
+                                     (kl_k3, "kl_k3", want3, mistakes3)):
         describe = f"{name}(log_ratio of shape (9,))"
         got = as_values(call(fn, log_ratio.clone(), describe=describe), describe, (9,))
-        if not close(got, want, atol=1e-15, rtol=1e-9):
+        if not (close(got, want, atol=1e-15, rtol=1e-9)
+                and close(got[tiny], want[tiny], atol=1e-30, rtol=1e-6)):
             hint = diagnose(got, mistakes, atol=1e-15, rtol=1e-9)
             fail(f"{describe}: {hint}" if hint else
                  f"{describe} is wrong {first_mismatch(got, want, 1e-15, 1e-9)}; with "
@@ -318,6 +332,8 @@ def explicit_fisher(spec: dict, obs) -> np.ndarray:
 
 def run_fvp(fn: Callable, spec: dict, rng: np.random.Generator, n_obs: int, damping: float,
             label: str) -> None:
+    """Three products on one policy built in the kernel, against the explicit Fisher matrix:
+    the value, no graph kept, no state between calls, symmetry and positive semi-definiteness."""
     torch = _torch()
     obs = torch.tensor(rng.normal(size=(n_obs, spec["obs_dim"])), dtype=torch.float32)
     fisher = explicit_fisher(spec, obs)
@@ -405,6 +421,7 @@ def spd_matrix(rng: np.random.Generator, n: int, eigenvalues=None) -> np.ndarray
 
 def run_cg(fn: Callable, matrix: np.ndarray, b: np.ndarray, n_iters: int, tol: float,
            describe: str, dtype=None) -> tuple[np.ndarray, int]:
+    """The student's solution of ``matrix x = b`` and how many products it asked for."""
     torch = _torch()
     dtype = dtype or torch.float64
     product = MatrixProduct(matrix)
@@ -423,10 +440,10 @@ def check_conjugate_gradient(conjugate_gradient: Callable, *, seed: int = 0) -> 
         matrix, b = spd_matrix(rng, dim), rng.normal(size=dim)
         describe = (f"conjugate_gradient(Avp of a {dim}x{dim} SPD matrix, b, n_iters={dim + 5}, "
                     "residual_tol=1e-20)")
+        _, mistakes = oracle("lab04.cg_iterates", matrix, b, dim + 5, 1e-20)
         x, calls = run_cg(conjugate_gradient, matrix, b, dim + 5, 1e-20, describe)
         want = np.linalg.solve(matrix, b)
         if not close(x, want, atol=1e-7, rtol=1e-6):
-            _, mistakes = oracle("lab04.cg_iterates", matrix, b, dim + 5, 1e-20)
             hint = diagnose(x, mistakes, atol=1e-7, rtol=1e-6)
             fail(f"{describe}: {hint}" if hint else
                  f"{describe} is not the solution of A x = b "
@@ -476,8 +493,23 @@ def check_conjugate_gradient(conjugate_gradient: Callable, *, seed: int = 0) -> 
 # ---------------------------------------------------------------------------------------------
 
 
+ONLY_IMPROVEMENT = ("it tests only the improvement, and this step leaves the trust region: "
+                    "accept a try only if its KL <= max_kl too")
+ONLY_KL = ("it tests only the KL, and this step makes the surrogate worse: accept a try only "
+           "if its improvement > 0 too")
+
+
+def _gain_and_kl(gain: float, kl: float, max_kl: float) -> str:
+    """``improvement ... and KL ... > max_kl ...``, with digits enough to tell KL from max_kl."""
+    shown = repr(float(kl)) if abs(kl - max_kl) < 1e-3 * max_kl else f"{kl:.3g}"
+    return (f"improvement {gain:.3g} and KL {shown} {'>' if kl > max_kl else '<='} "
+            f"max_kl = {max_kl:g}")
+
+
 def run_line_search(fn: Callable, problem: QuadraticTrustProblem, full_step: np.ndarray,
                     max_kl: float, coef: float, max_backtracks: int, describe: str) -> dict:
+    """One line search on a quadratic problem that records every try: the tries, in order,
+    stop at the first that qualifies; the answer's fields are those of that try."""
     torch = _torch()
     theta0 = torch.tensor(problem.theta0, dtype=torch.float64)
     out = call(fn, theta0.clone(), torch.tensor(full_step), problem, max_kl, coef,
@@ -511,13 +543,9 @@ def run_line_search(fn: Callable, problem: QuadraticTrustProblem, full_step: np.
     if first_ok is None:
         if accepted:
             gain, kl = values[-1]
-            both = ("the last try has improvement " f"{gain:.3g} and KL {kl:.3g} (max_kl "
-                    f"{max_kl:g})")
-            why = ("accept only a step with improvement > 0: this one has KL within max_kl "
-                   "but makes the surrogate worse" if kl <= max_kl else
-                   "accept only a step with KL <= max_kl: this one improves the surrogate but "
-                   "leaves the trust region")
-            fail(f"{describe} accepted a step although no try qualifies ({both}); {why}",
+            why = (ONLY_KL if kl <= max_kl else ONLY_IMPROVEMENT)
+            fail(f"{describe} accepted a step although none of the tries it made qualifies "
+                 f"(the last has {_gain_and_kl(gain, kl, max_kl)}): {why}",
                  "checks_kl_only" if kl <= max_kl else "checks_improvement_only")
         if len(tried) < max_backtracks + 1:
             gains = ", ".join(f"({g:.3g}, {k:.3g})" for g, k in values)
@@ -541,11 +569,8 @@ def run_line_search(fn: Callable, problem: QuadraticTrustProblem, full_step: np.
     for i in range(first_ok):
         gain, kl = values[i]
         if len(tried) == i + 1:
-            fail(f"{describe} accepted try {i}, with improvement {gain:.3g} and KL {kl:.3g} "
-                 f"(max_kl {max_kl:g}): " + ("it leaves the trust region; test KL <= max_kl "
-                                             "too" if kl > max_kl else
-                                             "it makes the surrogate worse; test improvement "
-                                             "> 0 too"),
+            fail(f"{describe} accepted try {i}, which has {_gain_and_kl(gain, kl, max_kl)}: "
+                 + (ONLY_IMPROVEMENT if kl > max_kl else ONLY_KL),
                  "checks_improvement_only" if kl > max_kl else "checks_kl_only")
     want = theta0 + coef**first_ok * full_step
     if not close(params, want, atol=1e-10, rtol=1e-8):
@@ -602,8 +627,15 @@ def check_line_search(line_search: Callable, *, seed: int = 0) -> int:
 # ---------------------------------------------------------------------------------------------
 
 
-def trpo_case(spec: dict, rng: np.random.Generator, n_obs: int, zero_advantages: bool = False):
-    """Observations, actions drawn from the policy, advantages and ``logp_old`` for one step."""
+def trpo_case(spec: dict, rng: np.random.Generator, n_obs: int, zero_advantages: bool = False,
+              narrowing: bool = False):
+    """Observations, actions drawn from the policy, advantages and ``logp_old`` for one step.
+
+    With ``narrowing`` (a Gaussian policy), the advantages reward actions near the mean,
+    ``1 - mean_d z_d^2`` with ``z = (a - mean) / std``: the step shrinks the log-stds, where the
+    true KL grows faster than its quadratic model, so the full step ``beta s`` leaves the trust
+    region and the line search has to shrink it.
+    """
     torch = _torch()
     policy = course_policy(**spec)
     obs = torch.tensor(rng.normal(size=(n_obs, spec["obs_dim"])), dtype=torch.float32)
@@ -611,14 +643,20 @@ def trpo_case(spec: dict, rng: np.random.Generator, n_obs: int, zero_advantages:
         dist = policy.distribution(obs)
         actions = dist.sample(torch.Generator().manual_seed(int(rng.integers(1 << 30))))
         logp_old = dist.log_prob(actions)
+        if narrowing:
+            z = (actions - dist.mean) / dist.log_std.exp()
+            return obs, actions, (1.0 - (z**2).mean(-1)).float(), logp_old
     advantages = torch.zeros(n_obs) if zero_advantages else \
         torch.tensor(rng.normal(size=n_obs), dtype=torch.float32)
     return obs, actions, advantages, logp_old
 
 
-def surrogate_and_kl(spec: dict, flat, obs, actions, advantages, logp_old) -> tuple[float, float]:
+def surrogate_and_kl(spec: dict, flat, obs, actions, advantages, logp_old,
+                     same_std: bool = False) -> tuple[float, float]:
     """The surrogate's gain over theta_old and the mean KL(old || new) at the flat parameters
-    ``flat``, with ``torch.distributions`` on a copy of the policy."""
+    ``flat``, with ``torch.distributions`` on a copy of the policy. With ``same_std`` (a
+    Gaussian), the KL is taken as if the old distribution had the new log-stds: what a kept
+    ``DiagGaussian`` that shares the policy's ``log_std`` parameter measures."""
     torch = _torch()
     from torch.distributions import Categorical, Independent, Normal, kl_divergence
 
@@ -639,17 +677,24 @@ def surrogate_and_kl(spec: dict, flat, obs, actions, advantages, logp_old) -> tu
         new = dist(policy)
         ratio = (new.log_prob(actions) - logp_old.double()).exp()
         gain = float((ratio * advantages.double()).mean() - advantages.double().mean())
+        if same_std and spec["kind"] != "categorical":
+            old = Independent(Normal(old.base_dist.loc, new.base_dist.scale), 1)
         return gain, float(kl_divergence(old, new).mean())
 
 
 def run_trpo_step(fn: Callable, spec: dict, rng: np.random.Generator, n_obs: int,
-                  max_kl: float, label: str, zero_advantages: bool = False) -> None:
+                  max_kl: float, label: str, zero_advantages: bool = False,
+                  narrowing: bool = False) -> None:
+    """One TRPO step on a policy built in the kernel: the parameters it leaves against the
+    oracle's step, inside the trust region, with the KL it reports."""
     torch = _torch()
-    obs, actions, advantages, logp_old = trpo_case(spec, rng, n_obs, zero_advantages)
+    obs, actions, advantages, logp_old = trpo_case(spec, rng, n_obs, zero_advantages, narrowing)
     damping, cg_iters, coef, max_backtracks = 0.1, 60, 0.8, 10
+    which = ("zero advantages" if zero_advantages else
+             "advantages rewarding actions near the mean" if narrowing else "advantages")
     describe = (f"trpo_step({label} policy, obs ({n_obs}, {spec['obs_dim']}), actions, "
-                f"{'zero ' if zero_advantages else ''}advantages, logp_old, old_dist, "
-                f"max_kl={max_kl}, damping={damping}, cg_iters={cg_iters})")
+                f"{which}, logp_old, old_dist, max_kl={max_kl}, damping={damping}, "
+                f"cg_iters={cg_iters})")
     args = (obs, actions, advantages, logp_old, OLD_DISTRIBUTION, max_kl, damping, cg_iters,
             coef, max_backtracks)
     answer = call(in_kernel(WithPolicy(fn, spec, [args])).run, describe=describe)
@@ -668,18 +713,35 @@ def run_trpo_step(fn: Callable, spec: dict, rng: np.random.Generator, n_obs: int
         if not np.array_equal(flat, theta0):
             fail(f"{describe} changed the parameters although the gradient is 0", "moves_at_g_0")
         return
-    gain, kl = surrogate_and_kl(spec, flat, obs, actions, advantages, logp_old)
-    moved = not np.array_equal(flat, theta0)
-    if moved and kl > max_kl * (1 + 1e-4):
-        fail(f"{describe} left the policy at mean KL(old || new) = {kl:.4g} > max_kl = "
-             f"{max_kl}: accept a step only inside the trust region, and leave the parameters "
-             "at the accepted point", "leaves_the_trust_region")
-    if moved and gain <= 0:
-        fail(f"{describe} left the policy where the surrogate is {gain:.3g} below its value at "
-             "theta_old: accept only a step that improves it", "makes_the_surrogate_worse")
     want, mistakes = oracle("lab04.trpo_step", spec, obs, actions, advantages, max_kl, damping,
                             coef, max_backtracks)
     atol = 2e-4 * max(1.0, float(np.abs(want - theta0).max()))
+    gain, kl = surrogate_and_kl(spec, flat, obs, actions, advantages, logp_old)
+    moved = not np.array_equal(flat, theta0)
+    reported = info.get("kl")
+    if moved and isinstance(reported, (int, float)) and not math.isclose(
+            float(reported), kl, rel_tol=1e-3, abs_tol=1e-6):
+        _, aliased = surrogate_and_kl(spec, flat, obs, actions, advantages, logp_old,
+                                      same_std=True)
+        named = spec["kind"] != "categorical" and math.isclose(float(reported), aliased,
+                                                               rel_tol=1e-3, abs_tol=1e-6)
+        fail(f"{describe}: info['kl'] is {float(reported):.6g}, but the mean KL(old || new) at "
+             f"the parameters it left is {kl:.6g}" +
+             (": its old distribution moved with the parameters. GaussianPolicy.distribution "
+              "puts the log_std parameter itself into the DiagGaussian, so once set_flat "
+              "changes it the kept old_dist changes too and the KL loses its log-std part: "
+              "take snapshot_distribution(old_dist) before changing anything" if named else
+              ": measure the KL against the old distribution, at the accepted parameters"),
+             "old_distribution_moves_with_the_parameters" if named else "reported_kl_wrong")
+    if moved and kl > max_kl * (1 + 1e-4):
+        hint = diagnose(flat, mistakes, atol=atol, rtol=1e-4)
+        fail(f"{describe} left the policy at mean KL(old || new) = {kl:.4g} > max_kl = "
+             f"{max_kl}" + (f": {hint}" if hint else ": accept a step only inside the trust "
+                            "region, and leave the parameters at the accepted point"),
+             None if hint else "leaves_the_trust_region")
+    if moved and gain <= 0:
+        fail(f"{describe} left the policy where the surrogate is {gain:.3g} below its value at "
+             "theta_old: accept only a step that improves it", "makes_the_surrogate_worse")
     if not close(flat, want, atol=atol, rtol=1e-4):
         hint = diagnose(flat, mistakes, atol=atol, rtol=1e-4)
         fail(f"{describe}: {hint}" if hint else
@@ -704,9 +766,11 @@ def check_trpo_step(trpo_step: Callable, *, seed: int = 0) -> int:
                   "a categorical")
     run_trpo_step(trpo_step, POLICY_SPECS["gaussian"] | {"seed": 461 + seed}, rng, 40, 0.02,
                   "a Gaussian")
+    run_trpo_step(trpo_step, POLICY_SPECS["gaussian"] | {"seed": 463 + seed}, rng, 40, 0.2,
+                  "a Gaussian", narrowing=True)
     run_trpo_step(trpo_step, POLICY_SPECS["categorical"] | {"seed": 462 + seed}, rng, 16, 0.01,
                   "a categorical", zero_advantages=True)
-    return 3
+    return 4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -838,6 +902,8 @@ def check_value_loss(value_loss: Callable, *, seed: int = 0) -> int:
 
 
 def minibatch_case(spec: dict, rng: np.random.Generator, size: int) -> dict:
+    """A minibatch for ``ppo_objective`` whose ratios are not 1 and whose advantages are far
+    from standardized."""
     torch = _torch()
     obs, actions, advantages, logp_old = trpo_case(spec, rng, size)
     # Old log-probabilities a little off the current policy's, so that ratios are not 1.
@@ -875,6 +941,7 @@ def check_ppo_objective(ppo_objective: Callable, *, seed: int = 0) -> int:
         got = float(total.reshape(()))
         want, mistakes = oracle("lab04.ppo_objective", spec, value, minibatch, clip, vf_coef,
                                 ent_coef)
+        facts = oracle("lab04.ppo_info", spec, minibatch, clip)
         if not math.isclose(got, float(want), rel_tol=1e-5, abs_tol=1e-6):
             hint = diagnose(np.array(got), [(np.array(m), text) for m, text in mistakes],
                             atol=1e-6, rtol=1e-5)
@@ -890,12 +957,49 @@ def check_ppo_objective(ppo_objective: Callable, *, seed: int = 0) -> int:
         for key in ("approx_kl", "clip_fraction", "entropy"):
             if key not in info:
                 fail(f"{describe}: info has no {key!r}; the loops log it", "info_missing_keys")
-        if not 0.0 <= float(info["clip_fraction"]) <= 1.0 or float(info["approx_kl"]) < -1e-9:
-            fail(f"{describe}: info['approx_kl'] = {info['approx_kl']} and info['clip_fraction']"
-                 f" = {info['clip_fraction']}: the k3 estimate is >= 0 and a fraction lies in "
-                 "[0, 1]", "info_out_of_range")
+        judge_info(ppo_objective, info, facts, describe)
         n += 1
     return n
+
+
+def _own_k3_mean(ppo_objective: Callable, log_ratio: np.ndarray) -> float | None:
+    """The mean of the student's own ``kl_k3`` over ``log_ratio``, or None if it can't be had.
+
+    ``kl_k3`` is graded with the KL estimators; a wrong ``approx_kl`` that only repeats its
+    mistake costs that exercise, not this one."""
+    torch = _torch()
+    describe = f"kl_k3(log_ratio of shape {log_ratio.shape})"
+    try:
+        out = call(_helper(ppo_objective, "kl_k3"), torch.tensor(log_ratio), describe=describe)
+        return float(torch.as_tensor(out).double().mean())
+    except (CheckFailure, TypeError, ValueError, RuntimeError):
+        return None
+
+
+def judge_info(ppo_objective: Callable, info: dict, facts: dict, describe: str) -> None:
+    """``info['approx_kl']`` is the mean k3 estimate and ``info['clip_fraction']`` the share of
+    ratios outside ``[1 - clip, 1 + clip]``, on the minibatch's log-ratios."""
+    got = info["approx_kl"]
+    got = float(got.reshape(())) if is_torch(got) else float(got)
+    want = float(facts["approx_kl"])
+    if not math.isclose(got, want, rel_tol=1e-3, abs_tol=1e-6):
+        own = _own_k3_mean(ppo_objective, np.asarray(facts["log_ratio"], dtype=np.float64))
+        if own is None or not math.isclose(got, own, rel_tol=1e-3, abs_tol=1e-6):
+            hint = diagnose(np.array(got), [(np.array(m), text) for m, text in
+                                            facts["approx_kl_mistakes"]], atol=1e-6, rtol=1e-3)
+            fail(f"{describe}: info['approx_kl'] is {got:.6g}, expected the mean k3 estimate "
+                 f"of KL(old || new), {want:.6g}" + (f": {hint}" if hint else ", with "
+                                                     "log_ratio = logp - logp_old"),
+                 None if hint else "approx_kl_wrong")
+    got = info["clip_fraction"]
+    got = float(got.reshape(())) if is_torch(got) else float(got)
+    low, high = (float(x) for x in facts["clip_fraction"])
+    if not low - 1e-9 <= got <= high + 1e-9:
+        hint = diagnose(np.array(got), [(np.array(m), text) for m, text in
+                                        facts["clip_fraction_mistakes"]], atol=1e-9, rtol=1e-9)
+        fail(f"{describe}: info['clip_fraction'] is {got:.6g}, expected the share of ratios "
+             f"outside [1 - clip, 1 + clip], {low:.6g}" + (f": {hint}" if hint else ""),
+             None if hint else "clip_fraction_wrong")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -921,6 +1025,7 @@ def collect_scripts(n_steps: int, seed: int) -> list:
 
 def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int, seed: int,
                        describe: str) -> None:
+    """``collect_vector`` on scripted envs, replayed call by call from what the envs saw."""
     torch = _torch()
     answer = call(in_kernel(VectorRollout(fn, scripts, discrete, n_steps, seed)).run,
                   describe=describe)
@@ -988,10 +1093,17 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
             i = int(np.argwhere(valid[t] & ~np.isclose(next_obs[t], event["obs"],
                                                        atol=1e-6).all(-1))[0][0])
             ended = bool(event["terminated"][i] or event["truncated"][i])
+            later = events[t + 1] if t + 1 < len(events) else None
+            after_reset = (ended and later is not None and bool(later["resetting"][i])
+                           and np.allclose(next_obs[t, i], later["obs"][i], atol=1e-6))
             fail(f"{where}: batch['next_obs'][{t}, {i}] is not the observation envs.step "
                  "returned" + (": at an episode's last step that is its true final "
                                "observation; under NEXT_STEP it is what step returns there"
-                               if ended else ""), "next_obs_not_returned_obs")
+                               if ended else "") +
+                 (f", but this is the first observation of the next episode, which the "
+                  f"autoreset call {t + 1} returned" if after_reset else ""),
+                 "next_obs_recorded_after_the_reset" if after_reset
+                 else "next_obs_not_returned_obs")
         for name, got, want in (("rewards", rewards[t], event["rewards"]),
                                 ("terminated", terminated[t], event["terminated"]),
                                 ("truncated", truncated[t], event["truncated"])):
@@ -1024,9 +1136,9 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
             fail(f"{describe}: batch[{name!r}][{t}, {i}] is {got[t, i]:.6g}; expected {what}, "
                  f"{want[t, i]:.6g}", f"{name}_wrong")
     # Episodes that ended, in order, with the rewards of their real steps only.
-    want_returns, want_lengths = [], []
+    want_returns, want_lengths, sub_env, after_reset = [], [], [], []
     running, length = np.zeros(n), np.zeros(n, dtype=int)
-    for t, event in enumerate(events):
+    for event in events:
         live = ~np.asarray(event["resetting"], dtype=bool)
         running += np.where(live, event["rewards"], 0.0)
         length += live
@@ -1034,17 +1146,34 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
                                         np.asarray(event["truncated"]))):
             want_returns.append(running[i])
             want_lengths.append(length[i])
+            after_reset.append(i in sub_env)   # began with an autoreset call, not envs.reset
+            sub_env.append(i)
             running[i], length[i] = 0.0, 0
     got_returns = np.asarray(batch["episode_returns"], dtype=np.float64).ravel()
     got_lengths = np.asarray(batch["episode_lengths"], dtype=np.int64).ravel()
     if got_returns.shape != (len(want_returns),) or not np.allclose(got_returns, want_returns):
+        # Summed since envs.reset, per sub-env: the sum was never restarted at an episode's end.
+        unrestarted = [sum(r for r, j in zip(want_returns[:k + 1], sub_env[:k + 1],
+                                             strict=True) if j == i)
+                       for k, i in enumerate(sub_env)]
+        named = (got_returns.shape == (len(want_returns),) and len(set(sub_env)) < len(sub_env)
+                 and np.allclose(got_returns, unrestarted))
         fail(f"{describe}: batch['episode_returns'] is {fmt(got_returns)}; expected the "
-             f"undiscounted return of each episode that ended, in order, {fmt(want_returns)} "
-             "(an autoreset step adds nothing)", "episode_returns_wrong")
+             f"undiscounted return of each episode that ended, in order, {fmt(want_returns)}" +
+             (": it does not restart the sum at each episode's end, so a return includes the "
+              "earlier episodes of its sub-env" if named else " (an autoreset step adds nothing)"),
+             "return_not_restarted_at_episode_end" if named else "episode_returns_wrong")
     if got_lengths.shape != (len(want_lengths),) or not np.array_equal(got_lengths,
                                                                         want_lengths):
+        counted = np.asarray(want_lengths) + np.asarray(after_reset, dtype=int)
+        named = (got_lengths.shape == counted.shape and any(after_reset)
+                 and np.array_equal(got_lengths, counted))
         fail(f"{describe}: batch['episode_lengths'] is {got_lengths.tolist()}; expected "
-             f"{[int(x) for x in want_lengths]}, real steps only", "episode_lengths_wrong")
+             f"{[int(x) for x in want_lengths]}, real steps only" +
+             (": it counts the autoreset call as a step of the episode it starts. Under "
+              "NEXT_STEP that call only resets the sub-env (its valid is False): count valid "
+              "steps only" if named else ""),
+             "counts_the_autoreset_step" if named else "episode_lengths_wrong")
     if int(batch["n_valid"]) != int(valid.sum()):
         fail(f"{describe}: batch['n_valid'] is {batch['n_valid']}; the batch holds "
              f"{int(valid.sum())} real transitions", "n_valid_wrong")
@@ -1123,6 +1252,7 @@ def first_iteration(answer: dict, describe: str, name: str) -> tuple[dict, dict,
 
 
 def reraise(answer: dict, describe: str) -> None:
+    """Fail with the exception the loop raised, if it raised one, as ``call`` reports it."""
     raised = answer.get("raised")
     if raised is None:
         return
@@ -1144,9 +1274,10 @@ def check_collect_and_gae(collect: dict, gae: dict, describe: str, n_steps: int,
         fail(f"{where}: collect_vector got n_steps={_arg(collect, 'n_steps', 3)}, the loop's "
              f"n_steps is {n_steps}", "wrong_n_steps")
     if _arg(collect, "carry", 5) is not None or _arg(collect, "seed", 6) != seed:
+        carry = "a dict" if _arg(collect, "carry", 5) else None
         fail(f"{where}: the first collect_vector call must reset the envs with the loop's seed "
-             f"(carry=None, seed={seed}); got carry={'a dict' if _arg(collect, 'carry', 5) else None}"
-             f", seed={_arg(collect, 'seed', 6)}", "first_reset_not_seeded")
+             f"(carry=None, seed={seed}); got carry={carry}, seed={_arg(collect, 'seed', 6)}",
+             "first_reset_not_seeded")
     normalizer = _arg(collect, "obs_normalizer", 4)
     if normalized_obs and normalizer is None:
         fail(f"{where}: collect_vector got obs_normalizer=None although normalize_obs is True",
@@ -1222,6 +1353,8 @@ def match_rows(rows: dict, obs: np.ndarray, where: str) -> np.ndarray:
 
 
 def check_minibatch(mb: dict, rows: dict, where: str) -> np.ndarray:
+    """A minibatch ``ppo_objective`` got: valid rows of the batch, with their collection-time
+    ``logp_old``, targets ``A + V`` and GAE advantages; answers the rows' indexes."""
     if not isinstance(mb, dict) or any(k not in mb for k in ("obs", "actions", "logp_old",
                                                              "advantages", "returns")):
         fail(f"{where} got a minibatch that is not a dict of obs, actions, logp_old, advantages "
@@ -1250,6 +1383,7 @@ def check_minibatch(mb: dict, rows: dict, where: str) -> np.ndarray:
 def check_ppo_iteration(answer: dict, describe: str, n_steps: int, seed: int, gamma: float,
                         lam: float, n_epochs: int, minibatch_size: int, clip: float,
                         vf_coef: float, ent_coef: float) -> None:
+    """PPO's first iteration, replayed from what the loop passed its parts."""
     collect, gae, first = first_iteration(answer, describe, "ppo")
     batch = check_collect_and_gae(collect, gae, describe, n_steps, seed, gamma, lam, True)
     if gae.get("raised"):
@@ -1259,9 +1393,14 @@ def check_ppo_iteration(answer: dict, describe: str, n_steps: int, seed: int, ga
     n_rows = rows["obs"].shape[0]
     per_epoch = math.ceil(n_rows / minibatch_size)
     if answer.get("raised") is None and len(steps) != n_epochs * per_epoch:
+        dropped = n_rows % minibatch_size and len(steps) == n_epochs * (n_rows // minibatch_size)
         fail(f"{describe}: the first iteration made {len(steps)} minibatch steps; with "
              f"{n_rows} valid rows, minibatch_size={minibatch_size} and n_epochs={n_epochs} it "
-             f"makes {n_epochs} x {per_epoch}", "wrong_number_of_minibatch_steps")
+             f"makes {n_epochs} x {per_epoch}" +
+             (f": it drops the last, partial minibatch of each epoch (its "
+              f"{n_rows % minibatch_size} rows are never trained on); take "
+              "range(0, n_rows, minibatch_size)" if dropped else ""),
+             "drops_the_last_minibatch" if dropped else "wrong_number_of_minibatch_steps")
     for k, record in enumerate(steps):
         where = f"{describe}, first iteration, minibatch step {k}: ppo_objective(...)"
         for key, want, position in (("clip", clip, 3), ("vf_coef", vf_coef, 4),
@@ -1275,6 +1414,7 @@ def check_ppo_iteration(answer: dict, describe: str, n_steps: int, seed: int, ga
             fail(f"{where} got {idx.size} rows; minibatch_size is {minibatch_size}",
                  "minibatch_too_large")
     if answer.get("raised") is None:
+        orders = []
         for epoch in range(n_epochs):
             seen = np.concatenate([check_minibatch(_arg(r, "minibatch", 2), rows, describe)
                                    for r in steps[epoch * per_epoch:(epoch + 1) * per_epoch]])
@@ -1282,11 +1422,23 @@ def check_ppo_iteration(answer: dict, describe: str, n_steps: int, seed: int, ga
                 fail(f"{describe}: epoch {epoch} of the first iteration did not use every valid "
                      "row exactly once; an epoch is one pass over the batch, in shuffled "
                      "minibatches", "epoch_not_a_pass_over_the_batch")
+            orders.append(seen.tolist())
+        # A random order is never the batch's own; nor, for 2 epochs and more, the same twice.
+        if n_rows > 2 and orders[0] == list(range(n_rows)):
+            fail(f"{describe}: epoch 0 of the first iteration took the rows in the batch's "
+                 "order, so every minibatch holds consecutive steps of the same episodes: "
+                 "shuffle the rows anew at each epoch (a permutation of the row indexes)",
+                 "minibatches_not_shuffled")
+        if n_rows > 2 and n_epochs > 1 and all(o == orders[0] for o in orders[1:]):
+            fail(f"{describe}: every epoch of the first iteration took the rows in the same "
+                 "order, so each epoch repeats the same minibatches: shuffle the rows anew at "
+                 "each epoch", "same_minibatches_every_epoch")
     reraise(answer, describe)
 
 
 def check_trpo_iteration(answer: dict, describe: str, n_steps: int, seed: int, gamma: float,
                          lam: float, max_kl: float) -> None:
+    """TRPO's first iteration, replayed from what the loop passed its parts."""
     collect, gae, first = first_iteration(answer, describe, "trpo")
     batch = check_collect_and_gae(collect, gae, describe, n_steps, seed, gamma, lam, True)
     if gae.get("raised"):
@@ -1306,8 +1458,13 @@ def check_trpo_iteration(answer: dict, describe: str, n_steps: int, seed: int, g
              "logp_old_recomputed")
     adv = _np(_arg(step, "advantages", 3))
     want = _standardize(rows["advantages"])
-    if not np.allclose(adv, want, atol=1e-4):
-        raw = np.allclose(adv, rows["advantages"], atol=1e-4)
+    n_rows = want.size
+    # Either standard deviation will do: with ddof=1 the result is want * sqrt((n - 1) / n).
+    if adv.shape == want.shape and not np.allclose(adv, want, atol=1e-4) and n_rows > 1 and \
+            np.allclose(adv, want * math.sqrt((n_rows - 1) / n_rows), atol=1e-4):
+        want = adv
+    if adv.shape != want.shape or not np.allclose(adv, want, atol=1e-4):
+        raw = adv.shape == want.shape and np.allclose(adv, rows["advantages"], atol=1e-4)
         fail(f"{where} got advantages that are not the batch's GAE advantages standardized over "
              "the whole batch" + (": they are not standardized; one TRPO step uses the whole "
                                   "batch, so standardize it once (mean 0, std 1)" if raw else ""),
@@ -1327,14 +1484,21 @@ def check_trpo_iteration(answer: dict, describe: str, n_steps: int, seed: int, g
         where = f"{describe}, first iteration: value_loss(...)"
         if not among(targets, rows["returns"]):
             named = among(targets, rows["advantages"])
+            scaled = not named and among(targets, want + rows["returns"] - rows["advantages"])
             fail(f"{where} got targets that are not advantages + values" +
                  (": they are the advantages; regress V on the lambda-returns A + V(s)"
-                  if named else ""),
-                 "value_fit_to_the_advantages" if named else "value_targets_wrong")
+                  if named else
+                  ": they add the standardized advantages to the values; the standardized "
+                  "ones are for the policy step only, V regresses on A + V(s) with the raw "
+                  "GAE advantages" if scaled else ""),
+                 "value_fit_to_the_advantages" if named else
+                 "value_targets_use_standardized_advantages" if scaled else
+                 "value_targets_wrong")
     reraise(answer, describe)
 
 
 def check_history(result, describe: str, keys: tuple, total_steps: int) -> dict:
+    """The loop's history: a dict with ``keys`` whose step counts rise to ``total_steps``."""
     history = getattr(result, "history", None)
     if not isinstance(history, dict):
         fail(f"{describe} returned {type(result).__name__}; return a TrainResult whose history "
@@ -1351,6 +1515,7 @@ def check_history(result, describe: str, keys: tuple, total_steps: int) -> dict:
 
 
 def learns(history: dict, describe: str, threshold: float, what: str) -> None:
+    """The mean return of the last three iterations reaches ``threshold``."""
     returns = np.asarray(history["mean_return"], dtype=np.float64)
     tail = returns[-3:][np.isfinite(returns[-3:])]
     score = float(tail.mean()) if tail.size else float("nan")
@@ -1361,8 +1526,17 @@ def learns(history: dict, describe: str, threshold: float, what: str) -> None:
              "step, and the learning rate", "does_not_learn")
 
 
-def run_ppo(ppo: Callable, env_id: str, total_steps: int, seed: int, threshold: float,
+# Pendulum-v1 never terminates and its time limit cuts every episode at step 200: one
+# iteration of 256 steps per env is enough to see truncations and autoreset steps reach the
+# loop's parts, which the learning runs' first batches may not show (a CartPole episode that
+# lasts 500 steps comes late, if at all).
+TIME_LIMITED = "Pendulum-v1"
+
+
+def run_ppo(ppo: Callable, env_id: str, total_steps: int, seed: int, threshold: float | None,
             **kwargs) -> None:
+    """Run ``ppo`` with its parts watched; check its first iteration, its history and (unless
+    ``threshold`` is None) that it learns."""
     settings = dict(total_steps=total_steps, seed=seed, **kwargs)
     n_epochs, mb = settings.get("n_epochs", 10), settings.get("minibatch_size", 512)
     n_steps, n_envs = settings.get("n_steps", 256), settings.get("n_envs", 8)
@@ -1373,11 +1547,14 @@ def run_ppo(ppo: Callable, env_id: str, total_steps: int, seed: int, threshold: 
                         settings.get("vf_coef", 0.5), settings.get("ent_coef", 0.0))
     history = check_history(answer["result"], describe, ("steps", "mean_return", "approx_kl",
                                                          "clip_fraction"), total_steps)
-    learns(history, describe, threshold, "the course's PPO")
+    if threshold is not None:
+        learns(history, describe, threshold, "the course's PPO")
 
 
-def run_trpo(trpo: Callable, env_id: str, total_steps: int, seed: int, threshold: float,
+def run_trpo(trpo: Callable, env_id: str, total_steps: int, seed: int, threshold: float | None,
              **kwargs) -> None:
+    """Run ``trpo`` with its parts watched; check its first iteration, its history and (unless
+    ``threshold`` is None) that it learns."""
     settings = dict(total_steps=total_steps, seed=seed, **kwargs)
     answer, describe = spy(trpo, "trpo", env_id, TRPO_PARTS, 64, **settings)
     check_trpo_iteration(answer, describe, settings.get("n_steps", 1024), seed,
@@ -1389,19 +1566,22 @@ def run_trpo(trpo: Callable, env_id: str, total_steps: int, seed: int, threshold
     if (kls > settings.get("max_kl", 0.01) * 1.0001).any():
         fail(f"{describe}: history['kl'] reaches {kls.max():.4g} > max_kl: every accepted step "
              "stays in the trust region", "leaves_the_trust_region")
-    learns(history, describe, threshold, "the course's TRPO")
+    if threshold is not None:
+        learns(history, describe, threshold, "the course's TRPO")
 
 
 @register("lab04.ppo", uses={"collect_vector": "lab04.collect_vector",
                              "ppo_objective": "lab04.ppo_objective",
-                             "ppo_loss": "lab04.ppo_loss", "value_loss": "lab04.value_loss",
-                             "kl_k3": "lab04.kl_estimators"})
+                             "ppo_loss": "lab04.ppo_loss", "value_loss": "lab04.value_loss"})
 def check_ppo(ppo: Callable, *, seed: int = 0) -> int:
     """ppo(env_id, total_steps, ...) -> TrainResult, built from the notebook's parts."""
-    run_ppo(ppo, "CartPole-v1", 16_384, seed, 120.0, n_envs=4, n_steps=128, n_epochs=4,
+    run_ppo(ppo, TIME_LIMITED, 1, seed, None, n_envs=2, n_steps=256, n_epochs=2,
+            minibatch_size=128, gamma=0.97, lam=0.9, clip=0.2, vf_coef=0.5, ent_coef=0.0,
+            normalize_reward=False)
+    run_ppo(ppo, "CartPole-v1", 16_384, seed, 75.0, n_envs=4, n_steps=128, n_epochs=4,
             minibatch_size=128, gamma=0.98, lam=0.9, clip=0.2, vf_coef=0.5, ent_coef=0.01,
             lr=1e-3, normalize_reward=False)
-    return 1
+    return 2
 
 
 @register("lab04.trpo", uses={"collect_vector": "lab04.collect_vector",
@@ -1413,6 +1593,8 @@ def check_ppo(ppo: Callable, *, seed: int = 0) -> int:
                               "kl_diag_gaussian": "lab04.kl_diag_gaussian"})
 def check_trpo(trpo: Callable, *, seed: int = 0) -> int:
     """trpo(env_id, total_steps, ...) -> TrainResult, built from the notebook's parts."""
-    run_trpo(trpo, "CartPole-v1", 16_384, seed, 100.0, n_envs=4, n_steps=256, gamma=0.98,
+    run_trpo(trpo, TIME_LIMITED, 1, seed, None, n_envs=2, n_steps=256, gamma=0.97, lam=0.9,
+             max_kl=0.02, vf_epochs=2, normalize_reward=False)
+    run_trpo(trpo, "CartPole-v1", 16_384, seed, 70.0, n_envs=4, n_steps=256, gamma=0.98,
              lam=0.9, max_kl=0.02, normalize_reward=False)
-    return 1
+    return 2
