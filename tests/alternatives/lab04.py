@@ -394,7 +394,7 @@ TRPO_STEP = [
     return info
 """),
     _whole("the gradient by backward() into .grad (restored after), the step scaled as "
-           "OpenAI baselines does (shs = s.Fs / 2)", "trpo_step", """\
+           "OpenAI baselines does (half_sfs = s.Fs / 2)", "trpo_step", """\
     old_dist = snapshot_distribution(old_dist)
     theta_old = get_flat(params)
     saved_grads = [p.grad for p in params]
@@ -414,10 +414,10 @@ TRPO_STEP = [
         return info
     s = conjugate_gradient(lambda u: fisher_vector_product(policy, obs, u, damping), g,
                            n_iters=cg_iters)
-    shs = 0.5 * float(s @ fisher_vector_product(policy, obs, s, damping))
-    if not (shs > 0 and math.isfinite(shs)):
+    half_sfs = 0.5 * float(s @ fisher_vector_product(policy, obs, s, damping))
+    if not (half_sfs > 0 and math.isfinite(half_sfs)):
         return info
-    lagrange = math.sqrt(shs / max_kl)      # the step s / lagrange has model KL max_kl
+    lagrange = math.sqrt(half_sfs / max_kl)      # the step s / lagrange has model KL max_kl
     full_step = (s / lagrange).to(theta_old.dtype)
 
     def evaluate(theta):

@@ -590,7 +590,8 @@ def run_step_gradient(step_gradient: Callable, threshold: float, mean: float, lo
         ], atol=1e-6, rtol=1e-5)
         message = message or f"exact is wrong {first_mismatch(exact, truth, 1e-6, 1e-5)}"
         fail(f"{describe}: {message}. With z = (c - mean) / sigma and phi the standard normal "
-             "density, d/dmean P(x > c) = phi(z) / sigma and d/dlog_std P(x > c) = phi(z) z.", "unnamed")
+             "density, d/dmean P(x > c) = phi(z) / sigma and d/dlog_std P(x > c) = phi(z) z.",
+             "unnamed")
     if np.abs(estimate).max() == 0.0:
         fail(f"{describe}: estimate is exactly 0. That is what the pathwise gradient of a step "
              "gives: f is flat wherever its derivative exists, so no gradient flows through x. "

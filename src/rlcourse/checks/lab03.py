@@ -137,7 +137,8 @@ def run_trajectory_score(trajectory_score: Callable, mdp: TabularMDP, logits: np
     fail(f"{describe} differs from finite differences of the whole log p(tau) = log mu(s_0) + "
          f"sum_t log pi(a_t|s_t) + sum_t log P(s_t+1|s_t, a_t), "
          f"{first_mismatch(got, want, 1e-6, 1e-5)}. "
-         f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}", "unnamed")
+         f"{hint or 'The dynamics terms have zero gradient, so only the policy terms remain.'}",
+         "unnamed")
 
 
 @register("lab03.trajectory_score")
@@ -184,7 +185,8 @@ def run_pg_estimate(tabular_pg_estimate: Callable, mdp: TabularMDP, logits: np.n
         (-want, "It has the wrong sign"),
     ])
     fail(f"{describe} should be (1/N) sum_t weights[t] grad log pi(a_t|s_t) with "
-         f"N = {batch.n_episodes}, but differs {first_mismatch(got, want)}. {hint or ''}", "unnamed")
+         f"N = {batch.n_episodes}, but differs {first_mismatch(got, want)}. {hint or ''}",
+         "unnamed")
 
 
 @register("lab03.tabular_pg_estimate")
