@@ -1185,3 +1185,295 @@ class VectorRollout(Portable):
         finally:
             envs.close()
         return {"result": result, "events": events}
+
+
+# ---------------------------------------------------------------------------------------------
+# lab 07: Q-networks, fitted Q iteration and replay
+# ---------------------------------------------------------------------------------------------
+
+
+def course_q_network(obs_dim: int, n_actions: int, hidden: tuple = (8,), seed: int = 0,
+                     norm: bool = False):
+    """A Q-network ``obs_dim -> hidden (ReLU) -> n_actions`` seeded the same way in the grader
+    and the kernel. With ``norm`` a ``BatchNorm1d`` follows the first layer, its running
+    statistics moved off their defaults, so the network has float and integer buffers."""
+    import torch
+    from torch import nn
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed) + 20_000)
+        sizes = [int(obs_dim), *(int(h) for h in hidden), int(n_actions)]
+        layers: list = []
+        for i in range(len(sizes) - 1):
+            layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+            if i < len(sizes) - 2:
+                if norm and i == 0:
+                    layers.append(nn.BatchNorm1d(sizes[i + 1]))
+                layers.append(nn.ReLU())
+        net = nn.Sequential(*layers)  # float32, as the students' networks are
+        if norm:
+            net.train()
+            with torch.no_grad():
+                for _ in range(2):
+                    net(torch.randn(16, int(obs_dim)) * 2 + 1)
+            net.eval()
+    return net
+
+
+def module_state(net) -> dict:
+    """A module's parameters and buffers by name, copied."""
+    return {k: v.detach().clone() for k, v in net.state_dict().items()}
+
+
+class WithQNetworks(Portable):
+    """``fn(*nets, *args)`` with course Q-networks (:func:`course_q_network`) built in the
+    kernel from ``specs``.
+
+    Answers ``{"answer": fn's answer (a tensor detached), "attached": whether that tensor had
+    a graph, "before"/"after": each network's state before and after the call, "grads": with
+    ``backward``, each network's parameter gradients (None where none arrived) after
+    ``answer.backward()``, "perturbed": with ``perturb``, each network's state after the
+    second network's parameters were all moved by +1 under no_grad}``: whether the first still
+    moves with it shows an update that shares tensors instead of copying them.
+    """
+
+    def __init__(self, fn: Callable, specs: list, args: tuple, backward: bool = False,
+                 perturb: bool = False):
+        self.fn, self.specs, self.args = fn, [dict(s) for s in specs], tuple(args)
+        self.backward, self.perturb = bool(backward), bool(perturb)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "specs": self.specs, "args": self.args,
+                "backward": self.backward, "perturb": self.perturb}
+
+    def run(self) -> dict:
+        import torch
+
+        nets = [course_q_network(**spec) for spec in self.specs]
+        before = [module_state(net) for net in nets]
+        answer = self.fn(*nets, *self.args)
+        out = {"answer": answer, "attached": False, "before": before, "grads": None,
+               "perturbed": None}
+        if isinstance(answer, torch.Tensor):
+            out["answer"] = answer.detach().clone()
+            out["attached"] = answer.grad_fn is not None
+            if self.backward and answer.grad_fn is not None and answer.numel() == 1:
+                answer.reshape(()).backward()
+                out["grads"] = [[None if p.grad is None else p.grad.detach().clone()
+                                 for p in net.parameters()] for net in nets]
+        out["after"] = [module_state(net) for net in nets]
+        if self.perturb and len(nets) > 1:
+            with torch.no_grad():
+                for p in nets[1].parameters():
+                    p.add_(1.0)
+            out["perturbed"] = [module_state(net) for net in nets]
+        return out
+
+
+class OneHotQ(Portable):
+    """A tabular Q fitted by least squares on one-hot features of (s, a), for fitted Q
+    iteration: ``fit(obs, actions, targets)`` gives every (s, a) in the data the mean of its
+    targets (``numpy.linalg.lstsq``; one not in the data gets 0), ``predict(obs)`` answers
+    ``(len(obs), n_actions)``. Before the first fit it predicts ``init`` (zeros if not given).
+    It counts its fits and predictions."""
+
+    sync = ("table", "n_fits", "n_predicts")
+
+    def __init__(self, n_states: int, n_actions: int, init=None):
+        self.n_states, self.n_actions = int(n_states), int(n_actions)
+        self.init = (np.zeros((self.n_states, self.n_actions)) if init is None
+                     else np.array(init, dtype=np.float64).reshape(self.n_states,
+                                                                   self.n_actions))
+        self.table = self.init.copy()
+        self.n_fits = self.n_predicts = 0
+
+    def portable_args(self) -> dict:
+        return {"n_states": self.n_states, "n_actions": self.n_actions, "init": self.init}
+
+    def _states(self, obs, what: str) -> np.ndarray:
+        obs = np.asarray(obs)
+        if obs.ndim != 1 or not np.issubdtype(obs.dtype, np.integer) or \
+                (obs.size and (obs.min() < 0 or obs.max() >= self.n_states)):
+            fail(f"{what} was given {obs.dtype} of shape {obs.shape}; pass the data's (N,) int "
+                 f"states in [0, {self.n_states})", "wrong_states_to_q")
+        return obs.astype(np.int64)
+
+    def fit(self, obs, actions, targets) -> None:
+        obs = self._states(obs, "q.fit(obs, actions, targets)")
+        actions = np.asarray(actions).astype(np.int64)
+        targets = np.asarray(targets, dtype=np.float64)
+        if actions.shape != obs.shape or targets.shape != obs.shape:
+            fail(f"q.fit(obs, actions, targets) was given shapes {obs.shape}, {actions.shape} "
+                 f"and {targets.shape}; pass one target per transition", "wrong_fit_shapes")
+        features = np.zeros((obs.size, self.n_states * self.n_actions))
+        features[np.arange(obs.size), obs * self.n_actions + actions] = 1.0
+        self.table = np.linalg.lstsq(features, targets, rcond=None)[0].reshape(
+            self.n_states, self.n_actions)
+        self.n_fits += 1
+
+    def predict(self, obs) -> np.ndarray:
+        obs = self._states(obs, "q.predict(obs)")
+        self.n_predicts += 1
+        return self.table[obs].copy()
+
+
+class NetworkQ(Portable):
+    """A Q-network fitted to targets with Adam on the Huber loss, for fitted Q iteration on
+    continuous observations: each ``fit`` continues from the current weights (warm start) for
+    ``epochs`` shuffled passes; ``predict(obs)`` answers float64 ``(len(obs), n_actions)``."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: tuple = (64, 64), epochs: int = 4,
+                 batch_size: int = 128, lr: float = 1e-3, seed: int = 0):
+        import torch
+
+        self.spec = {"obs_dim": int(obs_dim), "n_actions": int(n_actions),
+                     "hidden": tuple(int(h) for h in hidden), "epochs": int(epochs),
+                     "batch_size": int(batch_size), "lr": float(lr), "seed": int(seed)}
+        self.net = course_q_network(obs_dim, n_actions, hidden, seed)
+        self.optimizer = torch.optim.Adam(self.net.parameters(), lr=lr)
+        self.generator = torch.Generator().manual_seed(int(seed))
+
+    def portable_args(self) -> dict:
+        return dict(self.spec)
+
+    def fit(self, obs, actions, targets) -> None:
+        import torch
+
+        obs = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+        actions = torch.as_tensor(np.asarray(actions).astype(np.int64))
+        targets = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
+        for _ in range(self.spec["epochs"]):
+            order = torch.randperm(len(obs), generator=self.generator)
+            for rows in order.split(self.spec["batch_size"]):
+                q = self.net(obs[rows]).gather(1, actions[rows, None]).squeeze(1)
+                loss = torch.nn.functional.smooth_l1_loss(q, targets[rows])
+                self.optimizer.zero_grad()
+                loss.backward()
+                self.optimizer.step()
+
+    def predict(self, obs) -> np.ndarray:
+        import torch
+
+        with torch.no_grad():
+            x = torch.as_tensor(np.asarray(obs), dtype=torch.float32)
+            return self.net(x).double().numpy()
+
+
+def greedy_returns(q, env_id: str, seeds: list) -> np.ndarray:
+    """Undiscounted returns of one greedy episode of ``q.predict`` per seed."""
+    env = gym.make(env_id)
+    returns = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=int(seed))
+        done, total = False, 0.0
+        while not done:
+            action = int(np.argmax(q.predict(np.asarray(obs)[None])[0]))
+            obs, reward, terminated, truncated, _ = env.step(action)
+            total += float(reward)
+            done = terminated or truncated
+        returns.append(total)
+    env.close()
+    return np.asarray(returns)
+
+
+class FittedQRun(Portable):
+    """``fn(data, q, n_iterations, gamma)`` with a :class:`NetworkQ` built in the kernel from
+    ``q_spec``, then the greedy policy of the fitted ``q`` run on ``env_id`` from each of
+    ``eval_seeds``. Answers ``{"result": fn's answer, "returns": the greedy returns}``."""
+
+    def __init__(self, fn: Callable, data: dict, q_spec: dict, n_iterations: int, gamma: float,
+                 env_id: str, eval_seeds: list):
+        self.fn, self.data, self.q_spec = fn, dict(data), dict(q_spec)
+        self.n_iterations, self.gamma = int(n_iterations), float(gamma)
+        self.env_id, self.eval_seeds = str(env_id), [int(s) for s in eval_seeds]
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "data": self.data, "q_spec": self.q_spec,
+                "n_iterations": self.n_iterations, "gamma": self.gamma, "env_id": self.env_id,
+                "eval_seeds": self.eval_seeds}
+
+    def run(self) -> dict:
+        q = NetworkQ(**self.q_spec)
+        result = self.fn(self.data, q, self.n_iterations, self.gamma)
+        return {"result": result, "returns": greedy_returns(q, self.env_id, self.eval_seeds)}
+
+
+def buffer_footprint(buffer) -> dict:
+    """What a replay buffer holds, by attribute: numpy arrays and tensors by dtype, shape and
+    bytes; lists, deques and dicts by length. Nested one level (a dict of arrays)."""
+    out: dict = {}
+
+    def describe(name, value, depth):
+        if isinstance(value, np.ndarray):
+            out[name] = {"kind": "array", "dtype": str(value.dtype), "shape": list(value.shape),
+                         "nbytes": int(value.nbytes)}
+        elif type(value).__module__.split(".")[0] == "torch" and hasattr(value, "element_size"):
+            out[name] = {"kind": "array", "dtype": str(value.dtype).replace("torch.", ""),
+                         "shape": list(value.shape),
+                         "nbytes": int(value.element_size() * value.numel())}
+        elif isinstance(value, dict) and depth == 0:
+            for key, item in value.items():
+                describe(f"{name}[{key!r}]", item, 1)
+        elif hasattr(value, "__len__") and not isinstance(value, (str, bytes)):
+            try:
+                out[name] = {"kind": type(value).__name__, "length": len(value)}
+            except TypeError:
+                pass
+
+    for name, value in vars(buffer).items():
+        describe(name, value, 0)
+    return out
+
+
+class BufferScript(Portable):
+    """A replay buffer class run through a script in the kernel.
+
+    ``cls(**args)``, then each step of ``script``: ``["add", obs, action, reward, next_obs,
+    terminated, truncated]``, ``["sample", batch_size]`` or ``["len"]``. Answers ``{"results":
+    None for an add, the sampled dict or the length, "footprint": buffer_footprint before the
+    first step and after the last}``.
+    """
+
+    def __init__(self, cls: Callable, args: dict, script: list):
+        self.cls, self.args, self.script = cls, dict(args), [list(s) for s in script]
+
+    def portable_args(self) -> dict:
+        return {"cls": self.cls, "args": self.args, "script": self.script}
+
+    def run(self) -> dict:
+        buffer = self.cls(**self.args)
+        footprint = [buffer_footprint(buffer)]
+        results = []
+        for step in self.script:
+            if step[0] == "add":
+                results.append(buffer.add(*step[1:]))
+            elif step[0] == "sample":
+                results.append(buffer.sample(int(step[1])))
+            else:
+                results.append(len(buffer))
+        footprint.append(buffer_footprint(buffer))
+        return {"results": results, "footprint": footprint}
+
+
+class RecordingBuffer(Portable):
+    """A stand-in replay buffer that records every ``add(obs, action, reward, next_obs,
+    terminated, truncated)`` it is given, as plain lists."""
+
+    sync = ("added",)
+
+    def __init__(self):
+        self.added: list = []
+
+    def portable_args(self) -> dict:
+        return {}
+
+    def add(self, obs, action, reward, next_obs, terminated, truncated) -> None:
+        def plain(x):
+            x = np.asarray(x)
+            return x.item() if x.ndim == 0 else x.tolist()
+
+        self.added.append([plain(obs), plain(action), plain(reward), plain(next_obs),
+                           plain(terminated), plain(truncated)])
+
+    def __len__(self) -> int:
+        return len(self.added)

@@ -368,8 +368,9 @@ def _helper_verdict(helper_check: str, fn: Callable, seed: int) -> Verdict:
 
 
 def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
-    """The reference's definitions of the helpers ``names`` and of the reference functions
-    they call, as source text, leaving out the functions of the exercise being graded."""
+    """The reference's definitions of the helpers ``names`` (functions or classes) and of the
+    reference functions they call, as source text, leaving out the functions of the exercise
+    being graded."""
     import ast
     import inspect
     import pkgutil
@@ -386,7 +387,8 @@ def _reference_sources(lab: str, names: tuple, exclude: set) -> tuple[str, ...]:
     while todo:
         name = todo.pop()
         obj = getattr(module, name, None)
-        if name in seen or name in exclude or not inspect.isfunction(obj) \
+        if name in seen or name in exclude or not (inspect.isfunction(obj) or
+                                                   inspect.isclass(obj)) \
                 or obj.__module__ != module.__name__:
             continue
         seen.add(name)
