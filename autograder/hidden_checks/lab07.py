@@ -18,6 +18,7 @@ from rlcourse.checks import call, register
 from rlcourse.checks.lab07 import (
     LEARNING,
     STRUCTURE,
+    THRESHOLD,
     huber_case,
     proportional_mdp,
     run_act,
@@ -77,6 +78,10 @@ def td_target_oracle(rewards, terminated, next_q, gamma):
         (r + gamma * (1 - done) * q[:, 0], "it uses the first action's value; take the max "
                                            "over the actions"),
     ]
+    if q.shape[0] == q.shape[1]:
+        mistakes.append((r + gamma * (1 - done) * q.max(axis=0), "it takes the max over the "
+                         "batch axis (dim 0); take it over the actions, next_q.max(dim=1), one "
+                         "value per row"))
     return want, _distinct(want, mistakes)
 
 
@@ -500,9 +505,9 @@ def hidden_act(act, *, seed: int = 0) -> int:
 
 @register("lab07.dqn", hidden=True)
 def hidden_dqn(dqn, *, seed: int = 0) -> int:
-    settings = dict(STRUCTURE, n_envs=3, double=True, tau=0.3, target_update=4, delta=2.0,
+    settings = dict(STRUCTURE, n_envs=3, double=False, tau=0.3, target_update=4, delta=2.0,
                     gradient_steps=1, train_freq=3, gamma=0.9, eps_end=0.2,
                     env_kwargs={"max_episode_steps": 20})
     run_dqn(dqn, "CartPole-v1", 300, seed + 1, settings, None)
-    run_dqn(dqn, "CartPole-v1", 10_000, seed + 1000, LEARNING, 100.0, structure=False)
+    run_dqn(dqn, "CartPole-v1", 10_000, seed + 1000, LEARNING, THRESHOLD, structure=False)
     return 2

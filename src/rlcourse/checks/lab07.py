@@ -140,7 +140,10 @@ def check_td_target(td_target: Callable, *, seed: int = 0) -> int:
     torch = _torch()
     rng = np.random.default_rng(700 + seed)
     n = 0
-    for rows, n_actions, dtype, flags, gamma in ((7, 3, torch.float64, "bool", 0.9),
+    # The first batch is square, so that a max over the wrong axis still gives one number a
+    # row, and the check can say which axis it took.
+    for rows, n_actions, dtype, flags, gamma in ((4, 4, torch.float64, "bool", 0.9),
+                                                 (7, 3, torch.float64, "bool", 0.9),
                                                  (5, 4, torch.float32, "float", 0.99)):
         case = target_case(rng, rows, n_actions, dtype, flags)
         describe = (f"td_target(rewards ({rows},), terminated ({rows},) {flags}, next_q "
@@ -501,10 +504,8 @@ def run_buffer_wraparound(cls: Callable, seed: int, capacity: int, n_added: int,
     for i in range(n_added):
         script.append(numbered_transition(i, obs_shape, dtype))
         script.append(["len"])
-    batch, n_batches = 500, 8
-    script += [["sample", batch] for _ in range(n_batches)]
-    answer = script_buffer(cls, capacity, obs_shape, dtype, seed, script, describe)
-    results = answer["results"]
+    # The lengths first, on their own: a wrong length can make sampling crash.
+    results = script_buffer(cls, capacity, obs_shape, dtype, seed, script, describe)["results"]
     lengths = [results[2 * i + 1] for i in range(n_added)]
     want_lengths = [min(i + 1, capacity) for i in range(n_added)]
     if [int(x) if isinstance(x, (int, np.integer)) else x for x in lengths] != want_lengths:
@@ -513,6 +514,9 @@ def run_buffer_wraparound(cls: Callable, seed: int, capacity: int, n_added: int,
         fail(f"{describe}: len(buffer) is {lengths[k]} after {k + 1} adds, expected "
              f"{want_lengths[k]}: it counts the transitions held, at most capacity={capacity}",
              "wrong_len")
+    batch, n_batches = 500, 8
+    script += [["sample", batch] for _ in range(n_batches)]
+    results = script_buffer(cls, capacity, obs_shape, dtype, seed, script, describe)["results"]
     held = np.arange(max(0, n_added - capacity), n_added)
     ids = []
     for sample in results[2 * n_added:]:
@@ -526,14 +530,14 @@ def run_buffer_wraparound(cls: Callable, seed: int, capacity: int, n_added: int,
     se = math.sqrt(p * (1 - p) / ids.size)
     worst = int(np.argmax(np.abs(freq - p)))
     if abs(freq[worst] - p) > Z_TOL * se:
-        newest = int(held[-1])
         shown = ", ".join(f"{int(h)}: {f:.3f}" for h, f in zip(held, freq, strict=True))
         fail(f"{describe}: over {ids.size} sampled rows, transition {int(held[worst])} came "
              f"back with frequency {freq[worst]:.3f}, but each of the {held.size} held should "
              f"come back with 1/{held.size} = {p:.3f} (within {Z_TOL:g} standard errors, "
              f"{Z_TOL * se:.3f}). Frequencies: {shown}. Sample indexes uniformly from all the "
              "transitions held, rng.integers(0, len(self), size=batch_size)" +
-             (", not only the newest" if freq[list(held).index(newest)] > 2 * p else ""),
+             (", not only the newest" if freq[-1] > 1.3 * p or
+              (freq == 0).any() and freq[0] == 0 else ""),
              "sampling_not_uniform")
     return 1
 
@@ -861,10 +865,15 @@ def run_act(fn: Callable, spec: dict, obs: np.ndarray, epsilon: float, seed: int
     if not np.array_equal(first, again):
         fail(f"{describe}: two Generators seeded alike gave different actions; draw every "
              "random number from rng", "not_seeded_by_rng")
-    if np.array_equal(first, other):
-        fail(f"{describe}: Generators with seeds {seed} and {seed + 1} gave the same actions; "
-             "draw the coin flips and the random actions from rng", "ignores_rng")
-    for state in np.unique(obs[:, 0]):
+    # One coin for the whole batch: every row greedy, or every row uniformly random.
+    share = float((first == greedy).mean())
+    if 0 < epsilon < 1 and (share == 1.0 or abs(share - 1 / n_actions) <=
+                            Z_TOL * math.sqrt((1 / n_actions) * (1 - 1 / n_actions) / len(obs))):
+        fail(f"{describe}: {share:.0%} of the rows got their greedy action, where each row "
+             f"explores on its own with probability {epsilon} ({1 - epsilon + epsilon / n_actions:.0%}"
+             " greedy): every row explored or none did. Flip one coin per row, "
+             "rng.random(len(obs)) < epsilon", "one_coin_for_the_batch")
+    for index, state in enumerate(np.unique(obs[:, 0])):
         rows = obs[:, 0] == state
         probs = np.full(n_actions, epsilon / n_actions)
         probs[greedy[rows][0]] += 1 - epsilon
@@ -875,15 +884,15 @@ def run_act(fn: Callable, spec: dict, obs: np.ndarray, epsilon: float, seed: int
         if (z > Z_TOL).any():
             a = int(np.argmax(z))
             excluded = math.isclose(freq[greedy[rows][0]], 1 - epsilon, abs_tol=Z_TOL * se[a])
-            together = len(np.unique(first[rows] == greedy[rows])) == 1
-            fail(f"{describe}: in the {int(rows.sum())} rows of state {int(state)} action {a} "
+            fail(f"{describe}: in the {int(rows.sum())} rows of state {index} action {a} "
                  f"came with frequency {freq[a]:.3f}, expected {probs[a]:.3f} (greedy action "
                  f"{greedy[rows][0]}; within {Z_TOL:g} standard errors)" +
-                 (": every row explored or none did; flip one coin per row" if together else
-                  ": the random action leaves out the greedy one; draw it uniformly from all "
+                 (": the random action leaves out the greedy one; draw it uniformly from all "
                   "n_actions" if excluded else ""),
-                 "one_coin_for_the_batch" if together else
                  "random_action_excludes_greedy" if excluded else "wrong_frequencies")
+    if np.array_equal(first, other):
+        fail(f"{describe}: Generators with seeds {seed} and {seed + 1} gave the same actions; "
+             "draw the coin flips and the random actions from rng", "ignores_rng")
 
 
 @register("lab07.act")
@@ -1206,11 +1215,17 @@ STRUCTURE = {"n_envs": 2, "buffer_size": 1000, "batch_size": 16, "lr": 1e-3, "ga
              "learning_starts": 100, "train_freq": 2, "gradient_steps": 2, "target_update": 60,
              "tau": 1.0, "eps_start": 1.0, "eps_end": 0.1, "eps_fraction": 0.5, "double": False,
              "delta": 1.0, "hidden_sizes": (16,), "env_kwargs": {"max_episode_steps": 30}}
+STRUCTURE["double"] = True
 
 LEARNING = {"n_envs": 1, "buffer_size": 20_000, "batch_size": 64, "lr": 1e-3, "gamma": 0.99,
             "learning_starts": 500, "train_freq": 1, "gradient_steps": 1, "target_update": 250,
             "tau": 1.0, "eps_start": 1.0, "eps_end": 0.02, "eps_fraction": 0.3, "double": True,
             "delta": 1.0, "hidden_sizes": (64, 64)}
+
+
+# The mean return of the last 10 training episodes after LEARNING's 10,000 steps: the
+# reference's lowest over seeds 0-19 was 85 (a random policy gets about 22).
+THRESHOLD = 50.0
 
 
 def run_dqn(dqn: Callable, env_id: str, total_steps: int, seed: int, settings: dict,
@@ -1232,5 +1247,5 @@ def run_dqn(dqn: Callable, env_id: str, total_steps: int, seed: int, settings: d
 def check_dqn(dqn: Callable, *, seed: int = 0) -> int:
     """dqn(env_id, total_steps, ...) -> DQNResult, built from the notebook's parts."""
     run_dqn(dqn, "CartPole-v1", 400, seed, STRUCTURE, None)
-    run_dqn(dqn, "CartPole-v1", 10_000, seed, LEARNING, 100.0, structure=False)
+    run_dqn(dqn, "CartPole-v1", 10_000, seed, LEARNING, THRESHOLD, structure=False)
     return 2

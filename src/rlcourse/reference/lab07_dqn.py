@@ -422,9 +422,13 @@ def act(q_net: nn.Module, obs, epsilon: float, rng: np.random.Generator) -> np.n
 
 def make_q_network(obs_dim: int, n_actions: int, hidden_sizes=(256, 256),
                    seed: int = 0) -> nn.Module:
-    """An MLP ``obs_dim -> hidden... -> n_actions`` with ReLU, its weights drawn from ``seed``."""
+    """An MLP ``obs_dim -> hidden... -> n_actions`` with ReLU, its weights drawn from ``seed``.
+
+    Observations of any shape are flattened first (MinAtar's ``(10, 10, channels)`` grids as
+    well as CartPole's vectors), and cast to float by the caller.
+    """
     torch.manual_seed(seed)
-    return mlp([obs_dim, *hidden_sizes, n_actions], nn.ReLU)
+    return nn.Sequential(nn.Flatten(), mlp([obs_dim, *hidden_sizes, n_actions], nn.ReLU))
 
 @dataclass
 class DQNResult:
