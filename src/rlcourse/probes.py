@@ -1273,7 +1273,7 @@ class WithQNetworks(Portable):
 class OneHotQ(Portable):
     """A tabular Q fitted by least squares on one-hot features of (s, a), for fitted Q
     iteration: ``fit(obs, actions, targets)`` gives every (s, a) in the data the mean of its
-    targets (``numpy.linalg.lstsq``; one not in the data gets 0), ``predict(obs)`` answers
+    targets (the least-squares solution; one not in the data gets 0), ``predict(obs)`` answers
     ``(len(obs), n_actions)``. Before the first fit it predicts ``init`` (zeros if not given).
     It counts its fits and predictions."""
 
@@ -1305,9 +1305,13 @@ class OneHotQ(Portable):
         if actions.shape != obs.shape or targets.shape != obs.shape:
             fail(f"q.fit(obs, actions, targets) was given shapes {obs.shape}, {actions.shape} "
                  f"and {targets.shape}; pass one target per transition", "wrong_fit_shapes")
-        features = np.zeros((obs.size, self.n_states * self.n_actions))
-        features[np.arange(obs.size), obs * self.n_actions + actions] = 1.0
-        self.table = np.linalg.lstsq(features, targets, rcond=None)[0].reshape(
+        # The least-squares solution on one-hot features, in closed form: the mean target of
+        # each (s, a) in the data, and 0 (the minimum norm) for one that is not.
+        size = self.n_states * self.n_actions
+        pairs = obs * self.n_actions + actions
+        sums = np.bincount(pairs, weights=targets, minlength=size)
+        counts = np.bincount(pairs, minlength=size)
+        self.table = np.divide(sums, counts, out=np.zeros(size), where=counts > 0).reshape(
             self.n_states, self.n_actions)
         self.n_fits += 1
 

@@ -413,6 +413,7 @@ def numbered_transition(i: int, obs_shape: tuple, dtype) -> list:
 
 def script_buffer(cls: Callable, capacity: int, obs_shape: tuple, dtype, seed: int,
                   script: list, describe: str) -> dict:
+    """Run ``cls`` through ``script`` in the kernel (:class:`BufferScript`)."""
     args = {"capacity": capacity, "obs_shape": obs_shape, "obs_dtype": np.dtype(dtype).name,
             "seed": seed}
     answer = call(in_kernel(BufferScript(cls, args, script)).run, describe=describe)
@@ -643,6 +644,7 @@ def vector_step_case(rng: np.random.Generator, n_envs: int, obs_dim: int) -> dic
 
 
 def run_store_step(fn: Callable, step: dict, describe: str) -> None:
+    """One vector step through ``store_step`` into a recording buffer, checked add by add."""
     args = (RecordingBuffer(), step["obs"], step["actions"], step["rewards"], step["next_obs"],
             step["terminated"], step["truncated"], step["autoreset"])
     answer, after = call(in_kernel(Mutates(fn, args)).run, describe=describe)
@@ -713,6 +715,7 @@ def _states_equal(a: dict, b: dict, atol: float = 0.0) -> list:
 
 
 def run_hard_update(fn: Callable, specs: list, describe: str) -> None:
+    """``hard_update`` on two course networks: a copy, in place, of parameters and buffers."""
     answer = call(in_kernel(WithQNetworks(fn, specs, (), perturb=True)).run, describe=describe)
     (target0, online0), (target1, online1) = answer["before"], answer["after"]
     if _states_equal(online0, online1):
@@ -739,9 +742,10 @@ def run_hard_update(fn: Callable, specs: list, describe: str) -> None:
 
 
 def run_polyak_update(fn: Callable, specs: list, tau: float, describe: str) -> None:
+    """``polyak_update`` on two course networks, against the averaged state."""
     answer = call(in_kernel(WithQNetworks(fn, specs, (tau,), perturb=True)).run,
                   describe=describe)
-    (target0, online0), (target1, online1) = answer["before"], answer["after"]
+    (_, online0), (target1, online1) = answer["before"], answer["after"]
     if _states_equal(online0, online1):
         fail(f"{describe} changed the online network; only the target moves",
              "writes_into_online")
@@ -764,6 +768,7 @@ def run_polyak_update(fn: Callable, specs: list, tau: float, describe: str) -> N
 
 
 def take_named_id(message: str) -> str:
+    """The id of a mistake named by its message."""
     from rlcourse.checks.toolkit import mistake_id
 
     return mistake_id(message)
@@ -866,13 +871,18 @@ def run_act(fn: Callable, spec: dict, obs: np.ndarray, epsilon: float, seed: int
         fail(f"{describe}: two Generators seeded alike gave different actions; draw every "
              "random number from rng", "not_seeded_by_rng")
     # One coin for the whole batch: every row greedy, or every row uniformly random.
+    # (Only where the right share of greedy rows is far from 1 / n_actions, the share when
+    # every row explored.)
     share = float((first == greedy).mean())
-    if 0 < epsilon < 1 and (share == 1.0 or abs(share - 1 / n_actions) <=
-                            Z_TOL * math.sqrt((1 / n_actions) * (1 - 1 / n_actions) / len(obs))):
+    expected = 1 - epsilon + epsilon / n_actions
+    se_random = math.sqrt((1 / n_actions) * (1 - 1 / n_actions) / len(obs))
+    if 0 < epsilon < 1 and (share == 1.0 or abs(share - 1 / n_actions) <= Z_TOL * se_random
+                            < abs(expected - 1 / n_actions) / 2):
         fail(f"{describe}: {share:.0%} of the rows got their greedy action, where each row "
-             f"explores on its own with probability {epsilon} ({1 - epsilon + epsilon / n_actions:.0%}"
-             " greedy): every row explored or none did. Flip one coin per row, "
-             "rng.random(len(obs)) < epsilon", "one_coin_for_the_batch")
+             f"explores on its own with probability {epsilon} "
+             f"({expected:.0%} greedy): every row explored or none "
+             "did. Flip one coin per row, rng.random(len(obs)) < epsilon",
+             "one_coin_for_the_batch")
     for index, state in enumerate(np.unique(obs[:, 0])):
         rows = obs[:, 0] == state
         probs = np.full(n_actions, epsilon / n_actions)
@@ -934,6 +944,7 @@ def _forward(net, x: np.ndarray) -> np.ndarray:
 
 
 def reraise(answer: dict, describe: str) -> None:
+    """Fail with the exception the loop raised, if it raised one."""
     raised = answer.get("raised")
     if raised is None:
         return
@@ -945,6 +956,7 @@ def reraise(answer: dict, describe: str) -> None:
 
 
 def spy_dqn(dqn: Callable, env_id: str, settings: dict, limit: int) -> tuple:
+    """Run the student's loop with its parts watched; return (answer, describe)."""
     shown = ", ".join(f"{k}={v}" for k, v in settings.items())
     describe = f"dqn({env_id!r}, {shown}, progress=False)"
     spied = Spied(dqn, (env_id,), dict(settings, progress=False), DQN_PARTS, limit=limit)
@@ -1230,6 +1242,8 @@ THRESHOLD = 50.0
 
 def run_dqn(dqn: Callable, env_id: str, total_steps: int, seed: int, settings: dict,
             threshold: float | None, structure: bool = True) -> None:
+    """Run ``dqn`` with its parts watched; check its structure (unless ``structure`` is
+    False), its answer and (unless ``threshold`` is None) that it learns."""
     s = dict(settings, total_steps=total_steps, seed=seed)
     shown = {k: v for k, v in s.items() if k != "total_steps"}
     answer, describe = spy_dqn(dqn, env_id, dict(total_steps=total_steps, **shown),
