@@ -40,10 +40,12 @@ ENV = "CartPole-v1"
 STEPS = 50_000
 EVAL_EPISODES = 100
 
-# Ours: RL-Zoo's schedule (one burst of 128 updates every 256 steps), with Double DQN and the
-# learning rate decayed linearly to 0, which keeps the final network where the run got to.
-OURS = dict(n_envs=1, buffer_size=50_000, batch_size=64, lr=2.3e-3, lr_end=0.0, gamma=0.99,
-            learning_starts=1000, train_freq=256, gradient_steps=128, target_update=10,
+# Ours: RL-Zoo's schedule of bursts every 256 steps with a target re-synced every 10, but a
+# quarter of the gradient steps on batches four times larger, gamma 0.995, Double DQN, and the
+# learning rate decayed linearly to 0 (which keeps the final network where the run got to).
+# Chosen by a sweep of 22 settings over seeds 0-7 (summarized in benchmarks/dqn.md).
+OURS = dict(n_envs=1, buffer_size=100_000, batch_size=256, lr=2.3e-3, lr_end=0.0, gamma=0.995,
+            learning_starts=1000, train_freq=256, gradient_steps=32, target_update=10,
             eps_start=1.0, eps_end=0.04, eps_fraction=0.16, double=True,
             hidden_sizes=(256, 256))
 

@@ -284,6 +284,9 @@ ONE_BROKEN_HELPER = [
     ("lab02_score_function", "mean score with the wrong sign", "check_scores",
      "check_sf_gradients", "graded with the reference `gaussian_score`, since yours fails "
      "lab02.gaussian_score"),
+    # A class lent: the loop builds its buffer from the reference's ReplayBuffer.
+    ("lab07_dqn", "next_obs sampled at other indexes than obs", "check_replay", "check_dqn",
+     "graded with the reference `ReplayBuffer`, since yours fails lab07.replay_buffer"),
 ]
 
 

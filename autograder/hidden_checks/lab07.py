@@ -14,6 +14,7 @@ import math
 
 import numpy as np
 
+from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, register
 from rlcourse.checks.lab07 import (
     LEARNING,
@@ -412,9 +413,9 @@ def hidden_fitted_q_iteration(fitted_q_iteration, *, seed: int = 0) -> int:
             "lr": 1e-3, "seed": seed}
     describe = ("fitted_q_iteration(6000 transitions of a random policy on CartPole-v1, "
                 "q=NetworkQ(4, 2, hidden=(64, 64)), n_iterations=25, gamma=0.99)")
-    answer = call(FittedQRun(fitted_q_iteration, data, spec, 25, 0.99, "CartPole-v1",
-                             list(range(20_000 + 20 * seed, 20_000 + 20 * seed + 20))).run,
-                  describe=describe)
+    answer = call(in_kernel(FittedQRun(fitted_q_iteration, data, spec, 25, 0.99, "CartPole-v1",
+                                       list(range(20_000 + 20 * seed, 20_000 + 20 * seed + 20)))
+                            ).run, describe=describe)
     score = float(np.mean(answer["returns"]))
     if not score >= 2 * behaviour:
         fail(f"{describe}: the fitted Q's greedy policy returns {score:.1f} on average over 20 "

@@ -1481,3 +1481,19 @@ class RecordingBuffer(Portable):
 
     def __len__(self) -> int:
         return len(self.added)
+
+
+class StoreInto(Portable):
+    """``fn(buffer, *args)`` with a fresh :class:`RecordingBuffer` made in the kernel; answers
+    ``(fn's answer, the buffer's record of adds)`` as plain data."""
+
+    def __init__(self, fn: Callable, args: tuple):
+        self.fn, self.args = fn, tuple(args)
+
+    def portable_args(self) -> dict:
+        return {"fn": self.fn, "args": self.args}
+
+    def run(self) -> tuple:
+        buffer = RecordingBuffer()
+        answer = self.fn(buffer, *self.args)
+        return answer, buffer.added

@@ -35,11 +35,10 @@ from rlcourse.checks.toolkit import Z_TOL, diagnose, first_mismatch, fmt, is_tor
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     BufferScript,
     FittedQRun,
-    Mutates,
     NetworkQ,
     OneHotQ,
-    RecordingBuffer,
     Spied,
+    StoreInto,
     WithQNetworks,
     course_q_network,
     module_state,
@@ -645,10 +644,9 @@ def vector_step_case(rng: np.random.Generator, n_envs: int, obs_dim: int) -> dic
 
 def run_store_step(fn: Callable, step: dict, describe: str) -> None:
     """One vector step through ``store_step`` into a recording buffer, checked add by add."""
-    args = (RecordingBuffer(), step["obs"], step["actions"], step["rewards"], step["next_obs"],
+    args = (step["obs"], step["actions"], step["rewards"], step["next_obs"],
             step["terminated"], step["truncated"], step["autoreset"])
-    answer, after = call(in_kernel(Mutates(fn, args)).run, describe=describe)
-    added = after[0].added
+    answer, added = call(in_kernel(StoreInto(fn, args)).run, describe=describe)
     keep = np.flatnonzero(~step["autoreset"])
     if len(added) != keep.size:
         extra = len(added) == len(step["actions"])
