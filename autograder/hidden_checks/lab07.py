@@ -18,6 +18,7 @@ from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, register
 from rlcourse.checks.lab07 import (
     LEARNING,
+    LEARNING_STEPS,
     STRUCTURE,
     THRESHOLD,
     huber_case,
@@ -510,5 +511,6 @@ def hidden_dqn(dqn, *, seed: int = 0) -> int:
                     gradient_steps=1, train_freq=3, gamma=0.9, eps_end=0.2,
                     env_kwargs={"max_episode_steps": 20})
     run_dqn(dqn, "CartPole-v1", 300, seed + 1, settings, None)
-    run_dqn(dqn, "CartPole-v1", 10_000, seed + 1000, LEARNING, THRESHOLD, structure=False)
+    run_dqn(dqn, "CartPole-v1", LEARNING_STEPS, seed + 1000, LEARNING, THRESHOLD,
+            structure=False)
     return 2

@@ -1227,14 +1227,15 @@ STRUCTURE = {"n_envs": 2, "buffer_size": 1000, "batch_size": 16, "lr": 1e-3, "ga
              "delta": 1.0, "hidden_sizes": (16,), "env_kwargs": {"max_episode_steps": 30}}
 STRUCTURE["double"] = True
 
-LEARNING = {"n_envs": 1, "buffer_size": 20_000, "batch_size": 64, "lr": 1e-3, "gamma": 0.99,
-            "learning_starts": 500, "train_freq": 1, "gradient_steps": 1, "target_update": 250,
+LEARNING = {"n_envs": 1, "buffer_size": 10_000, "batch_size": 64, "lr": 2e-3, "gamma": 0.99,
+            "learning_starts": 500, "train_freq": 2, "gradient_steps": 1, "target_update": 200,
             "tau": 1.0, "eps_start": 1.0, "eps_end": 0.02, "eps_fraction": 0.3, "double": True,
             "delta": 1.0, "hidden_sizes": (64, 64)}
+LEARNING_STEPS = 6_000
 
 
-# The mean return of the last 10 training episodes after LEARNING's 10,000 steps: the
-# reference's lowest over seeds 0-19 was 85 (a random policy gets about 22).
+# The mean return of the last 10 training episodes after LEARNING's 6,000 steps: the
+# reference's lowest over seeds 0-19 was 99 (mean 178; a random policy gets about 22).
 THRESHOLD = 50.0
 
 
@@ -1259,5 +1260,5 @@ def run_dqn(dqn: Callable, env_id: str, total_steps: int, seed: int, settings: d
 def check_dqn(dqn: Callable, *, seed: int = 0) -> int:
     """dqn(env_id, total_steps, ...) -> DQNResult, built from the notebook's parts."""
     run_dqn(dqn, "CartPole-v1", 400, seed, STRUCTURE, None)
-    run_dqn(dqn, "CartPole-v1", 10_000, seed, LEARNING, THRESHOLD, structure=False)
+    run_dqn(dqn, "CartPole-v1", LEARNING_STEPS, seed, LEARNING, THRESHOLD, structure=False)
     return 2
