@@ -451,12 +451,9 @@ def sampled_ids(sample, describe: str, batch_size: int, obs_shape: tuple, dtype)
                  f"expected ({batch_size},)", "wrong_sample_shape")
     ids = arrays["obs"].reshape(batch_size, -1)[:, 0].astype(np.int64)
     # Every field of a row must belong to the same transition.
-    fields = {
-        "next_obs": arrays["next_obs"].reshape(batch_size, -1)[:, 0].astype(np.int64) - 1,
-        "actions": None, "rewards": None,
-    }
-    if not np.array_equal(fields["next_obs"] % 200, ids % 200):
-        row = int(np.argmax(fields["next_obs"] % 200 != ids % 200))
+    next_ids = arrays["next_obs"].reshape(batch_size, -1)[:, 0].astype(np.int64) - 1
+    if not np.array_equal(next_ids % 200, ids % 200):
+        row = int(np.argmax(next_ids % 200 != ids % 200))
         fail(f"{describe}: sampled row {row} has the obs of one transition and the next_obs of "
              "another; draw one set of indexes and take every field at them",
              "fields_of_different_transitions")
@@ -999,8 +996,7 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
     # Iterations: the records from one store_step to the next.
     bounds = stores + [len(calls)]
     starts = [0] + [b + 1 for b in stores[:-1]]
-    iterations = [calls[a: b + 1] if b < len(calls) else calls[a:]
-                  for a, b in zip(starts, stores, strict=True)]
+    iterations = [calls[a: b + 1] for a, b in zip(starts, stores, strict=True)]
     after_store = [calls[b + 1: bounds[k + 1]] for k, b in enumerate(stores)]
 
     # 1. The env: replayed with the actions store_step was given.
@@ -1094,16 +1090,15 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
     last_online = None
     sync_steps = []
     checked = 0
-    want_syncs = []
     for k in range(len(stores)):
-        for r in (calls[stores[k]],):
-            args = {n: _np(_arg(r, n, p)) for n, p in (("obs", 1), ("actions", 2),
-                                                       ("rewards", 3), ("next_obs", 4),
-                                                       ("terminated", 5), ("truncated", 6))}
-            for i in np.flatnonzero(~_np(_arg(r, "autoreset", 7), bool)):
-                stored.add(_row_key(args["obs"][i], args["actions"][i], args["rewards"][i],
-                                    args["next_obs"][i], args["terminated"][i],
-                                    args["truncated"][i]))
+        r = calls[stores[k]]
+        args = {n: _np(_arg(r, n, p)) for n, p in (("obs", 1), ("actions", 2), ("rewards", 3),
+                                                   ("next_obs", 4), ("terminated", 5),
+                                                   ("truncated", 6))}
+        for i in np.flatnonzero(~_np(_arg(r, "autoreset", 7), bool)):
+            stored.add(_row_key(args["obs"][i], args["actions"][i], args["rewards"][i],
+                                args["next_obs"][i], args["terminated"][i],
+                                args["truncated"][i]))
         steps_after = steps_before[k + 1] if k + 1 < len(steps_before) else steps
         trains = steps_after >= s["learning_starts"] and (k + 1) % s["train_freq"] == 0
         losses = [r for r in after_store[k] if r["name"] == "dqn_loss"]
@@ -1155,7 +1150,6 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
                 last_online = online
                 checked += 1
         crossed = steps_after // s["target_update"] > steps_before[k] // s["target_update"]
-        want_syncs.append(crossed)
         if len(updates) != int(crossed):
             every = len(updates) and not crossed
             fail(f"{where} the target network was updated {len(updates)} times; update it "
@@ -1185,10 +1179,6 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
                      "target is the copy the losses use", "update_arguments_swapped")
             synced = _forward(target, probe)
             sync_steps.append(steps_after)
-    if not any(want_syncs):
-        return
-    if not sync_steps:
-        fail(f"{describe} never updated the target network", "never_synced")
 
 
 def _row_key(obs, action, reward, next_obs, terminated, truncated) -> tuple:
