@@ -19,6 +19,7 @@ import pytest
 from rlcourse.grading.cli import discover, grade_batch
 from rlcourse.grading.sandbox import Limits, bubblewrap_available
 from tests.conftest import (
+    LABS,
     REPO,
     cell_source,
     lab_path,
@@ -548,6 +549,23 @@ def test_nbgrader_layout_grades_the_lab_by_name_and_notes_the_rest(tmp_path):
     assert any("a-draft.ipynb" in n and "not graded" in n for n in notes["ann"])
     assert any(f"no notebook named {LAB}.ipynb" in n for n in notes["ben"])
     assert len(strays) == 1 and strays[0].startswith("cat.ipynb")
+
+
+@pytest.mark.parametrize("lab", LABS)
+def test_the_grader_runs_every_cell_up_to_the_last_graded_one_and_no_further(lab):
+    from rlcourse.grading.engine import _nbgrader, rebuild
+
+    source = load_notebook(solution_path(lab))
+    plan, problems, _ = rebuild(load_notebook(solution_path(lab)), source)
+    assert not problems
+    code = [c for c in source["cells"] if c["cell_type"] == "code"]
+    last = max(i for i, c in enumerate(code) if _nbgrader(c).get("grade"))
+    assert len(plan) == last + 1 and plan[-1][0] == "test"
+    for (kind, step), cell in zip(plan, code, strict=False):
+        if kind == "code":
+            assert step == cell_source(cell)
+        else:
+            assert step[0] == _nbgrader(cell)["grade_id"]
 
 
 def test_a_stray_file_gets_a_warning_row(tmp_path):

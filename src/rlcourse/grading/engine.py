@@ -8,6 +8,9 @@
    and grading goes on.
 3. **Score.** At each graded test cell the grader runs that cell's checks itself, here, calling
    the student's functions through the data-only bridge (:mod:`rlcourse.bridge`).
+
+The cells after the last graded cell (a lab's closing experiments) are not run: they can't
+change a score, and they are most of a notebook's time in some labs.
 """
 
 from __future__ import annotations
@@ -90,7 +93,8 @@ def parse_checks(source: str) -> list[CheckCall]:
 
 
 def rebuild(submission: dict, source: dict) -> tuple[list[tuple[str, object]], list[str], dict]:
-    """The cells to run: the course's own cells, with the student's answer cells spliced in.
+    """The cells to run: the course's own cells, with the student's answer cells spliced in,
+    up to the last graded cell.
 
     Returns:
         ``(plan, problems, answers)``: ``plan`` is a list of ``("code", source)`` and
@@ -130,6 +134,10 @@ def rebuild(submission: dict, source: dict) -> tuple[list[tuple[str, object]], l
                                   parse_checks(_source(cell)))))
         else:
             plan.append(("code", _source(cell)))
+    # The cells after the last graded cell (the experiments) can't change a score: not run.
+    tests = [i for i, (kind, _) in enumerate(plan) if kind == "test"]
+    if tests:
+        plan = plan[: tests[-1] + 1]
     return plan, problems, answers
 
 
