@@ -97,10 +97,12 @@ def pytest_configure(config):
 def shared_once(tmp_path_factory, key: str, build) -> dict:
     """``build(folder)`` once per test run, even when xdist runs tests on several workers.
 
-    pytest-xdist's ``loadgroup`` does not always keep a group on one worker (seen with 3.8.0),
-    and an expensive fixture, such as grading a whole lab, would then run on each of them. The
-    first worker to take the lock builds the result into a folder shared by the run and saves
-    what ``build`` returns as JSON; the others wait for it and read it back.
+    ``--dist loadgroup`` keeps the tests of a group on one worker (pytest-xdist 3.8.0 on
+    pytest 9 did not, and tests/test_environment.py checks it now), but a test run with other
+    options, or a later xdist, may split a group; an expensive fixture, such as grading a whole
+    lab, would then run on each worker. The first worker to take the lock builds the result
+    into a folder shared by the run and saves what ``build`` returns as JSON; the others wait
+    for it and read it back.
 
     Args:
         tmp_path_factory: pytest's factory; its base folder tells where the run's files go.

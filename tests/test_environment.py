@@ -56,3 +56,27 @@ def test_pyproject_pins_no_versions():
     text = (REPO / "pyproject.toml").read_text()
     deps = re.search(r"^dependencies = \[(.*?)\]", text, re.M | re.S).group(1)
     assert not re.search(r"[=<>~]", deps), f"pyproject.toml pins versions: {deps}"
+
+
+def test_xdist_keeps_a_group_on_one_worker(tmp_path):
+    """The expensive fixtures (a lab graded whole) rely on `--dist loadgroup`: a group split
+    over two workers leaves one of them waiting on the other (pytest-xdist 3.8.0 on pytest 9
+    ignored the groups altogether)."""
+    import subprocess
+
+    (tmp_path / "test_grouped.py").write_text(
+        "import os\nimport pathlib\nimport pytest\n"
+        "@pytest.mark.parametrize('i', range(6))\n"
+        "@pytest.mark.xdist_group('one')\n"
+        "def test_in_group(i):\n"
+        "    pathlib.Path(f'seen-{i}').write_text(os.environ['PYTEST_XDIST_WORKER'])\n"
+        "@pytest.mark.parametrize('i', range(6))\n"
+        "def test_ungrouped(i):\n"
+        "    pass\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-p", "no:cacheprovider", "-n", "2", "--dist",
+         "loadgroup", "-o", "addopts=", str(tmp_path)],
+        cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    workers = {(tmp_path / f"seen-{i}").read_text() for i in range(6)}
+    assert len(workers) == 1, f"the group ran on {sorted(workers)}"
