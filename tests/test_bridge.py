@@ -286,6 +286,48 @@ def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
     assert namespace["part"] is part
 
 
+def test_a_spied_method_is_recorded_and_the_class_is_put_back():
+    """``"Class.method"`` watches a method of one of the notebook's classes, bound ``self``
+    included: its own method is restored afterwards, and an inherited one uncovered again."""
+    from rlcourse.bridge import in_kernel
+    from rlcourse.probes import Spied
+
+    namespace = {"np": np}
+    exec(
+        "class Base:\n"
+        "    def size(self):\n"
+        "        return 1\n"
+        "class Pool(Base):\n"
+        "    def __init__(self):\n"
+        "        self.items = []\n"
+        "    def add(self, item, weight=1.0):\n"
+        "        self.items.append(item * weight)\n"
+        "        return len(self.items)\n"
+        "def fill(n):\n"
+        "    pool = Pool()\n"
+        "    for i in range(n):\n"
+        "        pool.add(float(i))\n"
+        "    if n > 2:\n"
+        "        raise RuntimeError('after filling')\n"
+        "    return pool.size() + len(pool.items)\n", namespace)
+    pool_cls = namespace["Pool"]
+    own_add = pool_cls.__dict__["add"]
+    bridge = LoopbackBridge(namespace)
+    answer = in_kernel(Spied(bridge.function("fill"), (2,), {},
+                             ("Pool.add", "Pool.size", "Pool.missing", "Nobody.add"),
+                             limit=5)).run()
+    assert answer["result"] == 3 and answer["counts"]["Pool.add"] == 2
+    first = answer["calls"][0]
+    assert first["name"] == "Pool.add" and first["arguments"]["item"] == 0.0
+    assert first["arguments"]["weight"] == 1.0 and first["result"] == 1
+    assert [c["name"] for c in answer["calls"]] == ["Pool.add", "Pool.add", "Pool.size"]
+    assert pool_cls.__dict__["add"] is own_add and "size" not in pool_cls.__dict__
+    assert not hasattr(pool_cls, "missing")
+    failed = in_kernel(Spied(bridge.function("fill"), (3,), {}, ("Pool.add",))).run()
+    assert failed["raised"]["type"] == "RuntimeError" and failed["counts"]["Pool.add"] == 3
+    assert pool_cls.__dict__["add"] is own_add
+
+
 @pytest.mark.parametrize("answer", [
     None, [], {"calls": "x", "counts": {}}, {"calls": [{"name": "gae"}], "counts": {"gae": 1}},
     {"calls": [{"name": "collect_batch", "arguments": {}, "after": {}, "result": "<Batch>"}],

@@ -285,7 +285,7 @@ ONE_BROKEN_HELPER = [
      "check_sf_gradients", "graded with the reference `gaussian_score`, since yours fails "
      "lab02.gaussian_score"),
     # A class lent: the loop builds its buffer from the reference's ReplayBuffer.
-    ("lab07_dqn", "next_obs sampled at other indexes than obs", "check_replay", "check_dqn",
+    ("lab07_dqn", "next_obs read from the transition's own row", "check_replay", "check_dqn",
      "graded with the reference `ReplayBuffer`, since yours fails lab07.replay_buffer"),
 ]
 

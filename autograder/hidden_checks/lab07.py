@@ -4,7 +4,7 @@ oracles the visible checks ask for by name.
 The hidden cases reuse the visible checks' machinery on settings the visible checks leave out:
 wider batches and float32 flags, a Huber delta far from 1, larger networks, a larger MDP for
 fitted Q iteration and a network fitted on CartPole data, buffers of capacity 1 and of integer
-observations, other vector steps, other taus and schedules, and the loop with Double DQN,
+observations over three sub-envs, other taus and schedules, and the loop with Double DQN,
 Polyak averaging and three sub-envs.
 """
 
@@ -34,12 +34,10 @@ from rlcourse.checks.lab07 import (
     run_hard_update,
     run_huber,
     run_polyak_update,
-    run_store_step,
     run_td_target,
     target_case,
     transition_batch,
     update_specs,
-    vector_step_case,
 )
 from rlcourse.checks.oracles import oracle_def
 from rlcourse.checks.toolkit import fmt
@@ -428,31 +426,17 @@ def hidden_fitted_q_iteration(fitted_q_iteration, *, seed: int = 0) -> int:
 
 @register("lab07.replay_buffer", hidden=True)
 def hidden_replay_buffer(replay_buffer, *, seed: int = 0) -> int:
-    n = run_buffer_wraparound(replay_buffer, seed + 100, 1, 3, (2,), np.float32,
-                              "ReplayBuffer(capacity=1) after 3 adds")
-    n += run_buffer_wraparound(replay_buffer, seed + 200, 10, 37, (), np.int64,
-                               "ReplayBuffer(capacity=10, obs_shape=(), obs_dtype=int64) after "
-                               "37 adds")
-    n += run_buffer_seed(replay_buffer, seed + 300, f"ReplayBuffer(capacity=32, seed={seed + 300})")
-    n += run_buffer_memory(replay_buffer, seed, 12, (84, 84),
-                           "ReplayBuffer(capacity=12, obs_shape=(84, 84), obs_dtype=uint8)")
+    n = run_buffer_wraparound(replay_buffer, seed + 100, 1, 2, 3, (2,), np.float32,
+                              "ReplayBuffer(capacity=1, n_envs=2) after 3 calls of add")
+    n += run_buffer_wraparound(replay_buffer, seed + 200, 10, 3, 37, (), np.int64,
+                               "ReplayBuffer(capacity=10, n_envs=3, obs_shape=(), "
+                               "obs_dtype=int64) after 37 calls of add")
+    n += run_buffer_seed(replay_buffer, seed + 300,
+                         f"ReplayBuffer(capacity=16, n_envs=2, seed={seed + 300})")
+    n += run_buffer_memory(replay_buffer, seed, 12, 3, (84, 84),
+                           "ReplayBuffer(capacity=12, n_envs=3, obs_shape=(84, 84), "
+                           "obs_dtype=uint8)")
     return n
-
-
-@register("lab07.store_step", hidden=True)
-def hidden_store_step(store_step, *, seed: int = 0) -> int:
-    rng = np.random.default_rng(10_750 + seed)
-    step = vector_step_case(rng, 8, 4)
-    step["autoreset"][:] = True
-    step["autoreset"][3] = False
-    step["terminated"][:] = step["truncated"][:] = False
-    step["rewards"][step["autoreset"]] = 0.0
-    step["truncated"][3] = True
-    run_store_step(store_step, step, "store_step(buffer, 8 sub-envs, 7 of them at their "
-                                     "autoreset step)")
-    step = vector_step_case(rng, 5, 2)
-    run_store_step(store_step, step, "store_step(buffer, 5 sub-envs)")
-    return 2
 
 
 @register("lab07.hard_update", hidden=True)

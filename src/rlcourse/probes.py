@@ -711,11 +711,13 @@ class Spied(Portable):
 
     A training loop is built from parts (collect a batch, compute advantages, fit a value
     function, take a step). While ``fn`` runs, each global function named in ``watch`` (looked
-    up where ``fn`` was defined: the student's notebook) is replaced by a wrapper that records
+    up where ``fn`` was defined: the student's notebook), and each method named
+    ``"Class.method"`` of a global class there, is replaced by a wrapper that records
     its first ``limit`` calls: the arguments bound to the helper's own parameter names
     (defaults filled in), and the answer, each as :func:`_snapshot` takes it; a torch module
     among the arguments is recorded again after the call (``"after"``), as the call left it.
-    The globals are put back when ``fn`` returns or raises.
+    A method's record binds ``self`` too (recorded by its type's name). The globals and
+    methods are put back when ``fn`` returns or raises.
 
     Answers ``{"result": fn's answer, "raised": None, or the exception fn raised as
     ``{"type", "message", "where"}``, "calls": [{"name", "arguments", "result", "after",
@@ -740,6 +742,12 @@ class Spied(Portable):
         calls: list = []
         counts = {name: 0 for name in self.watch}
         saved = {name: namespace[name] for name in self.watch if callable(namespace.get(name))}
+        methods = {}  # "Class.method" -> (the class, what its own __dict__ held, or None)
+        for name in self.watch:
+            owner, _, method = name.partition(".")
+            cls = namespace.get(owner)
+            if method and isinstance(cls, type) and callable(getattr(cls, method, None)):
+                methods[name] = (cls, cls.__dict__.get(method))
 
         def watched(name: str, original: Callable) -> Callable:
             try:
@@ -780,12 +788,21 @@ class Spied(Portable):
         try:
             for name, original in saved.items():
                 namespace[name] = watched(name, original)
+            for name, (cls, _) in methods.items():
+                method = name.partition(".")[2]
+                setattr(cls, method, watched(name, getattr(cls, method)))
             result = self.fn(*self.args, **self.kwargs)
         except Exception as exc:  # answered as data, so the check still sees the calls made
             raised = {"type": type(exc).__name__, "message": str(exc)[:2000],
                       "where": _student_line(exc)}
         finally:
             namespace.update(saved)
+            for name, (cls, own) in methods.items():
+                method = name.partition(".")[2]
+                if own is None:
+                    delattr(cls, method)  # it was inherited: uncover the base's again
+                else:
+                    setattr(cls, method, own)
         return {"result": result, "raised": raised, "calls": calls, "counts": counts}
 
 
@@ -1432,10 +1449,10 @@ def buffer_footprint(buffer) -> dict:
 class BufferScript(Portable):
     """A replay buffer class run through a script in the kernel.
 
-    ``cls(**args)``, then each step of ``script``: ``["add", obs, action, reward, next_obs,
-    terminated, truncated]``, ``["sample", batch_size]`` or ``["len"]``. Answers ``{"results":
-    None for an add, the sampled dict or the length, "footprint": buffer_footprint before the
-    first step and after the last}``.
+    ``cls(**args)``, then each step of ``script``: ``["add", *arguments]``,
+    ``["sample", batch_size]`` or ``["len"]``. Answers ``{"results": what each step returned
+    (the add's answer, the sampled dict or the length), "footprint": buffer_footprint before
+    the first step and after the last}``.
     """
 
     def __init__(self, cls: Callable, args: dict, script: list):
@@ -1457,43 +1474,3 @@ class BufferScript(Portable):
                 results.append(len(buffer))
         footprint.append(buffer_footprint(buffer))
         return {"results": results, "footprint": footprint}
-
-
-class RecordingBuffer(Portable):
-    """A stand-in replay buffer that records every ``add(obs, action, reward, next_obs,
-    terminated, truncated)`` it is given, as plain lists."""
-
-    sync = ("added",)
-
-    def __init__(self):
-        self.added: list = []
-
-    def portable_args(self) -> dict:
-        return {}
-
-    def add(self, obs, action, reward, next_obs, terminated, truncated) -> None:
-        def plain(x):
-            x = np.asarray(x)
-            return x.item() if x.ndim == 0 else x.tolist()
-
-        self.added.append([plain(obs), plain(action), plain(reward), plain(next_obs),
-                           plain(terminated), plain(truncated)])
-
-    def __len__(self) -> int:
-        return len(self.added)
-
-
-class StoreInto(Portable):
-    """``fn(buffer, *args)`` with a fresh :class:`RecordingBuffer` made in the kernel; answers
-    ``(fn's answer, the buffer's record of adds)`` as plain data."""
-
-    def __init__(self, fn: Callable, args: tuple):
-        self.fn, self.args = fn, tuple(args)
-
-    def portable_args(self) -> dict:
-        return {"fn": self.fn, "args": self.args}
-
-    def run(self) -> tuple:
-        buffer = RecordingBuffer()
-        answer = self.fn(buffer, *self.args)
-        return answer, buffer.added

@@ -3,7 +3,7 @@
 See ``tests/alternatives/__init__.py`` for what an :class:`Alternative` holds and how the tests
 use it. Several cells hold more than one solution block (``reference_bodies`` gives them in
 order): ``targets`` holds ``td_target``, ``double_td_target`` and ``huber_loss``; ``replay``
-holds the four methods of ``ReplayBuffer`` and ``store_step``; ``target`` holds
+holds the four methods of ``ReplayBuffer``; ``target`` holds
 ``hard_update``, ``polyak_update``, ``linear_epsilon`` and ``act``.
 
 Float32 appears where the contract leaves the precision open (the targets of a float32 batch,
@@ -19,7 +19,7 @@ _BODIES = reference_bodies("lab07_dqn")
 _TD, _DOUBLE, _HUBER = _BODIES["targets"]
 (_DQN_LOSS,) = _BODIES["dqn_loss"]
 (_FQI,) = _BODIES["fqi"]
-_INIT, _LEN, _ADD, _SAMPLE, _STORE = _BODIES["replay"]
+_INIT, _LEN, _ADD, _SAMPLE = _BODIES["replay"]
 _HARD, _POLYAK, _EPSILON, _ACT = _BODIES["target"]
 (_DQN,) = _BODIES["dqn"]
 
@@ -132,68 +132,84 @@ FQI = [
 ]
 
 REPLAY = [
-    _rewrite("a dict of arrays and a full flag; a vectorized store_step", "replay", (_INIT, """\
-        shapes = {"obs": (self.obs_shape, self.obs_dtype),
-                  "next_obs": (self.obs_shape, self.obs_dtype), "actions": ((), np.int64),
-                  "rewards": ((), np.float64), "terminated": ((), bool), "truncated": ((), bool)}
-        self.store = {k: np.zeros((self.capacity, *shape), dtype)
-                      for k, (shape, dtype) in shapes.items()}
-        self.cursor = 0
-        self.full = False
+    _rewrite("a ring of capacity + 1 frames beside capacity rows of fields, a dict of arrays, "
+             "rejection sampling", "replay", (_INIT, """\
+        n = self.n_envs
+        self.frames = np.zeros((self.capacity + 1, n, *self.obs_shape), self.obs_dtype)
+        self.store = {"actions": np.zeros((self.capacity, n), np.int64),
+                      "rewards": np.zeros((self.capacity, n), np.float64),
+                      "terminated": np.zeros((self.capacity, n), bool),
+                      "truncated": np.zeros((self.capacity, n), bool),
+                      "real": np.zeros((self.capacity, n), bool)}
+        self.steps = 0
 """), (_LEN, """\
-        return self.capacity if self.full else self.cursor
+        return int(self.store["real"][: min(self.steps, self.capacity)].sum())
 """), (_ADD, """\
-        for key, value in zip(BATCH_KEYS, (obs, action, reward, next_obs, terminated, truncated)):
-            self.store[key][self.cursor] = value
-        self.cursor += 1
-        if self.cursor == self.capacity:
-            self.cursor, self.full = 0, True
+        t = self.steps
+        row = t % self.capacity
+        self.frames[t % (self.capacity + 1)] = obs
+        self.frames[(t + 1) % (self.capacity + 1)] = next_obs
+        for key, value in (("actions", actions), ("rewards", rewards),
+                           ("terminated", terminated), ("truncated", truncated)):
+            self.store[key][row] = value
+        real = ~np.asarray(autoreset, dtype=bool)
+        self.store["real"][row] = real
+        self.steps += 1
+        return int(real.sum())
 """), (_SAMPLE, """\
-        picks = self.rng.choice(len(self), size=batch_size, replace=True)
-        return {key: self.store[key][picks].copy() for key in BATCH_KEYS}
-"""), (_STORE, """\
-    live = np.flatnonzero(~np.asarray(autoreset, dtype=bool))
-    for i in live:
-        buffer.add(obs[i], int(actions[i]), float(rewards[i]), next_obs[i],
-                   bool(terminated[i]), bool(truncated[i]))
-    return int(live.size)
+        held = min(self.steps, self.capacity)
+        rows, envs = np.empty(0, np.int64), np.empty(0, np.int64)
+        while rows.size < batch_size:  # draw (row, sub-env) uniformly, keep the transitions
+            r = self.rng.integers(0, held, size=batch_size)
+            e = self.rng.integers(0, self.n_envs, size=batch_size)
+            keep = self.store["real"][r, e]
+            rows, envs = np.concatenate([rows, r[keep]]), np.concatenate([envs, e[keep]])
+        rows, envs = rows[:batch_size], envs[:batch_size]
+        newest = self.steps - 1
+        t = newest - (newest - rows) % self.capacity  # the step each row holds
+        out = {key: self.store[key][rows, envs]
+               for key in ("actions", "rewards", "terminated", "truncated")}
+        out["obs"] = self.frames[t % (self.capacity + 1), envs]
+        out["next_obs"] = self.frames[(t + 1) % (self.capacity + 1), envs]
+        return out
 """)),
     _rewrite("torch tensors as storage, a torch Generator for the draws", "replay", (_INIT, """\
-        def empty(shape, dtype):
-            return torch.from_numpy(np.zeros((self.capacity, *shape), dtype))
+        def empty(*shape, dtype):
+            return torch.from_numpy(np.zeros(shape, dtype))
 
-        self.obs = empty(self.obs_shape, self.obs_dtype)
-        self.next_obs = empty(self.obs_shape, self.obs_dtype)
-        self.actions = empty((), np.int64)
-        self.rewards = empty((), np.float32)
-        self.terminated = empty((), bool)
-        self.truncated = empty((), bool)
+        rows = self.capacity + 1
+        self.obs = empty(rows, self.n_envs, *self.obs_shape, dtype=self.obs_dtype)
+        self.actions = empty(rows, self.n_envs, dtype=np.int64)
+        self.rewards = empty(rows, self.n_envs, dtype=np.float32)
+        self.terminated = empty(rows, self.n_envs, dtype=bool)
+        self.truncated = empty(rows, self.n_envs, dtype=bool)
+        self.whole = empty(rows, self.n_envs, dtype=bool)
         self.generator = torch.Generator().manual_seed(int(seed))
-        self.added = 0
+        self.row = 0
 """), (_LEN, """\
-        return min(self.added, self.capacity)
+        return int(self.whole.sum())
 """), (_ADD, """\
-        i = self.added % self.capacity
-        self.obs[i] = torch.from_numpy(np.array(obs, dtype=self.obs_dtype))
-        self.next_obs[i] = torch.from_numpy(np.array(next_obs, dtype=self.obs_dtype))
-        self.actions[i] = int(action)
-        self.rewards[i] = float(reward)
-        self.terminated[i] = bool(terminated)
-        self.truncated[i] = bool(truncated)
-        self.added += 1
+        nxt = (self.row + 1) % (self.capacity + 1)
+        self.obs[self.row] = torch.as_tensor(np.asarray(obs, dtype=self.obs_dtype))
+        self.obs[nxt] = torch.as_tensor(np.asarray(next_obs, dtype=self.obs_dtype))
+        self.actions[self.row] = torch.as_tensor(np.asarray(actions, dtype=np.int64))
+        self.rewards[self.row] = torch.as_tensor(np.asarray(rewards, dtype=np.float32))
+        self.terminated[self.row] = torch.as_tensor(np.asarray(terminated, dtype=bool))
+        self.truncated[self.row] = torch.as_tensor(np.asarray(truncated, dtype=bool))
+        fresh = ~torch.as_tensor(np.asarray(autoreset, dtype=bool))
+        self.whole[self.row] = fresh
+        self.whole[nxt] = False
+        self.row = nxt
+        return int(fresh.sum())
 """), (_SAMPLE, """\
-        rows = torch.randint(len(self), (batch_size,), generator=self.generator)
-        return {"obs": self.obs[rows], "actions": self.actions[rows],
-                "rewards": self.rewards[rows], "next_obs": self.next_obs[rows],
-                "terminated": self.terminated[rows], "truncated": self.truncated[rows]}
-"""), (_STORE, """\
-    added = 0
-    for i, skip in enumerate(autoreset):
-        if not skip:
-            buffer.add(obs[i], actions[i], rewards[i], next_obs[i], terminated[i],
-                       truncated[i])
-            added = added + 1
-    return added
+        entries = torch.nonzero(self.whole)  # (k, 2): row, sub-env
+        picks = entries[torch.randint(len(entries), (batch_size,), generator=self.generator)]
+        rows, envs = picks[:, 0], picks[:, 1]
+        after = (rows + 1) % (self.capacity + 1)
+        return {"obs": self.obs[rows, envs], "actions": self.actions[rows, envs],
+                "rewards": self.rewards[rows, envs], "next_obs": self.obs[after, envs],
+                "terminated": self.terminated[rows, envs],
+                "truncated": self.truncated[rows, envs]}
 """)),
 ]
 

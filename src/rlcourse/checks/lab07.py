@@ -29,7 +29,7 @@ from collections.abc import Callable
 import numpy as np
 
 from rlcourse.bridge import in_kernel
-from rlcourse.checks import call, fail, gradient, register
+from rlcourse.checks import CheckFailure, call, fail, gradient, register
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import Z_TOL, diagnose, first_mismatch, fmt, is_torch, take_named
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
@@ -38,7 +38,6 @@ from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's 
     NetworkQ,
     OneHotQ,
     Spied,
-    StoreInto,
     WithQNetworks,
     course_q_network,
     module_state,
@@ -401,20 +400,53 @@ def check_fitted_q_iteration(fitted_q_iteration: Callable, *, seed: int = 0) -> 
 # ---------------------------------------------------------------------------------------------
 
 
-def numbered_transition(i: int, obs_shape: tuple, dtype) -> list:
-    """Transition ``i``: its observation's entries are ``i % 200`` (and ``+1`` for the next
-    one), its action ``i % 3``, reward ``i / 10``; terminated and truncated cycle through all
-    four combinations."""
-    obs = np.full(obs_shape, i % 200, dtype=dtype)
-    return ["add", obs, i % 3, i / 10, np.full(obs_shape, i % 200 + 1, dtype=dtype),
-            i % 4 in (1, 3), i % 4 in (2, 3)]
+def vector_stream(n_steps: int, n_envs: int, obs_shape: tuple, dtype) -> tuple[list, dict]:
+    """``n_steps`` calls of ``envs.step`` on ``n_envs`` sub-envs, as a real NEXT_STEP loop makes
+    them, with numbered observations.
+
+    Step ``t`` of sub-env ``e`` is entry ``k = t * n_envs + e``: its observation's entries are
+    ``k % 200`` (so its ``next_obs``, the next step's observation, holds ``(k + n_envs) % 200``),
+    its action ``k % 3``, its reward ``k / 10``. Episodes end every few steps, each sub-env at
+    its own steps, terminated, truncated or both in turn, and the call after an end is that
+    sub-env's autoreset step (reward 0, both flags False).
+
+    Returns:
+        ``(script, truth)``: the ``["add", obs, actions, rewards, next_obs, terminated,
+        truncated, autoreset]`` steps, and ``truth`` with the ``(n_steps, n_envs)`` arrays
+        ``actions``, ``rewards``, ``terminated``, ``truncated``, ``autoreset``.
+    """
+    def observation(t):
+        k = t * n_envs + np.arange(n_envs)
+        return (k % 200).reshape(n_envs, *([1] * len(obs_shape))) * np.ones(
+            (n_envs, *obs_shape))
+
+    truth = {name: np.zeros((n_steps, n_envs), kind) for name, kind in (
+        ("actions", np.int64), ("rewards", np.float64), ("terminated", bool),
+        ("truncated", bool), ("autoreset", bool))}
+    script, autoreset = [], np.zeros(n_envs, bool)
+    for t in range(n_steps):
+        k = t * n_envs + np.arange(n_envs)
+        phase = t + np.arange(n_envs)
+        ends = (phase % 4 == 3) & ~autoreset
+        kind = (phase // 4) % 3  # 0: terminated, 1: truncated, 2: both
+        terminated, truncated = ends & (kind != 1), ends & (kind != 0)
+        rewards = np.where(autoreset, 0.0, k / 10)
+        for name, value in (("actions", k % 3), ("rewards", rewards),
+                            ("terminated", terminated), ("truncated", truncated),
+                            ("autoreset", autoreset)):
+            truth[name][t] = value
+        script.append(["add", observation(t).astype(dtype), k % 3, rewards.astype(np.float32),
+                       observation(t + 1).astype(dtype), terminated, truncated,
+                       autoreset.copy()])
+        autoreset = terminated | truncated
+    return script, truth
 
 
-def script_buffer(cls: Callable, capacity: int, obs_shape: tuple, dtype, seed: int,
-                  script: list, describe: str) -> dict:
+def script_buffer(cls: Callable, capacity: int, n_envs: int, obs_shape: tuple, dtype,
+                  seed: int, script: list, describe: str) -> dict:
     """Run ``cls`` through ``script`` in the kernel (:class:`BufferScript`)."""
-    args = {"capacity": capacity, "obs_shape": obs_shape, "obs_dtype": np.dtype(dtype).name,
-            "seed": seed}
+    args = {"capacity": capacity, "n_envs": n_envs, "obs_shape": obs_shape,
+            "obs_dtype": np.dtype(dtype).name, "seed": seed}
     answer = call(in_kernel(BufferScript(cls, args, script)).run, describe=describe)
     if not isinstance(answer, dict) or "results" not in answer:
         fail(f"{describe}: the script came back malformed; run the notebook from the top",
@@ -422,9 +454,10 @@ def script_buffer(cls: Callable, capacity: int, obs_shape: tuple, dtype, seed: i
     return answer
 
 
-def sampled_ids(sample, describe: str, batch_size: int, obs_shape: tuple, dtype) -> np.ndarray:
-    """The transition index of every sampled row (from its observation), after checking the
-    sample's keys, shapes, dtypes and that each row is one transition, whole."""
+def sampled_ids(sample, describe: str, batch_size: int, obs_shape: tuple, dtype,
+                n_envs: int) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The entry numbers (mod 200) of every sampled row's obs and next_obs, and the sample as
+    numpy arrays, after checking its keys, shapes and dtypes."""
     if not isinstance(sample, dict):
         fail(f"{describe}: sample(...) returned {type(sample).__name__}; return a dict with the "
              f"keys {list(BATCH_KEYS)}", "sample_not_a_dict")
@@ -434,116 +467,172 @@ def sampled_ids(sample, describe: str, batch_size: int, obs_shape: tuple, dtype)
              "sample_missing_keys")
     arrays = {k: _np(sample[k], None) if is_torch(sample[k]) else np.asarray(sample[k])
               for k in BATCH_KEYS}
-    for key, shape in (("obs", obs_shape), ("next_obs", obs_shape)):
+    for key in ("obs", "next_obs"):
         if arrays[key].shape != (batch_size, *obs_shape):
             fail(f"{describe}: sample({batch_size})[{key!r}] has shape {arrays[key].shape}, "
-                 f"expected {(batch_size, *shape)}", "wrong_sample_shape")
+                 f"expected {(batch_size, *obs_shape)}: one row per transition, each a "
+                 "sub-env's observation", "wrong_sample_shape")
         if arrays[key].dtype != np.dtype(dtype):
             fail(f"{describe}: sample({batch_size})[{key!r}] is {arrays[key].dtype}; the "
                  f"buffer was made with obs_dtype={np.dtype(dtype).name}. Store and return "
                  "observations in their own dtype (a uint8 frame is 1 byte a pixel; as float32 "
                  "it is 4)", "observations_not_in_their_dtype")
-    for key in BATCH_KEYS[1:]:
-        if key in ("next_obs",):
-            continue
+    for key in ("actions", "rewards", "terminated", "truncated"):
         if arrays[key].shape != (batch_size,):
             fail(f"{describe}: sample({batch_size})[{key!r}] has shape {arrays[key].shape}, "
                  f"expected ({batch_size},)", "wrong_sample_shape")
-    ids = arrays["obs"].reshape(batch_size, -1)[:, 0].astype(np.int64)
-    # Every field of a row must belong to the same transition.
-    next_ids = arrays["next_obs"].reshape(batch_size, -1)[:, 0].astype(np.int64) - 1
-    if not np.array_equal(next_ids % 200, ids % 200):
-        row = int(np.argmax(next_ids % 200 != ids % 200))
-        fail(f"{describe}: sampled row {row} has the obs of one transition and the next_obs of "
-             "another; draw one set of indexes and take every field at them",
+    ids = arrays["obs"].reshape(batch_size, -1)[:, 0].astype(np.int64) if obs_shape else \
+        arrays["obs"].astype(np.int64)
+    nexts = arrays["next_obs"].reshape(batch_size, -1)[:, 0].astype(np.int64) if obs_shape \
+        else arrays["next_obs"].astype(np.int64)
+    return ids, nexts, arrays
+
+
+def check_rows(ids: np.ndarray, nexts: np.ndarray, arrays: dict, describe: str, truth: dict,
+               held: np.ndarray, n_envs: int) -> np.ndarray:
+    """Each row is an entry the buffer still holds, that is a transition, and whose fields
+    (next_obs included) are that entry's. Returns the entry number of every row."""
+    n_steps = truth["actions"].shape[0]
+    # Observations repeat every 200 entries: map each row to the newest entry with that number
+    # (the scripts here keep fewer than 200 entries, so it is unique).
+    newest = {k % 200: k for k in range((n_steps + 1) * n_envs)}
+    entry = np.array([newest.get(int(i) % 200, -1) for i in ids])
+    steps, envs = np.divmod(entry, n_envs)
+    after = [r for r in range(len(ids)) if steps[r] == n_steps]
+    if after:
+        r = after[0]
+        fail(f"{describe}: sampled row {r} has as its obs sub-env {envs[r]}'s next_obs at the "
+             f"newest call ({n_steps}): the row after the newest holds only that observation, "
+             "not a transition (its action, reward and flags are an overwritten step's)",
+             "samples_the_row_after_the_newest")
+    gone = [r for r in range(len(ids)) if entry[r] < 0 or steps[r] not in held]
+    if gone:
+        r = gone[0]
+        fail(f"{describe}: sampled row {r} is the step of sub-env {envs[r]} at call "
+             f"{steps[r] + 1}, which the buffer no longer holds (it holds calls "
+             f"{held.min() + 1} to {held.max() + 1}). When full, each add overwrites the "
+             "oldest call", "samples_overwritten_transitions")
+    # A transition's next_obs is its sub-env's next observation: n_envs entries on.
+    if not np.array_equal((nexts - ids) % 200, np.full(len(ids), n_envs % 200)):
+        r = int(np.argmax((nexts - ids) % 200 != n_envs % 200))
+        fail(f"{describe}: sampled row {r} has the obs of sub-env {envs[r]}'s step at call "
+             f"{steps[r] + 1} and a next_obs that is not that sub-env's next observation; "
+             "next_obs of (row i, sub-env e) is obs of (row i + 1, sub-env e)",
              "fields_of_different_transitions")
-    return ids, arrays
-
-
-def check_rows(ids: np.ndarray, arrays: dict, describe: str, held: np.ndarray) -> None:
-    """Each row's action, reward and flags are those of transition ``held[...]`` it names."""
-    # Observations repeat every 200 transitions: map each row to the newest held transition
-    # with that number (scripts here keep fewer than 200 held, so it is unique).
-    lookup = {int(i) % 200: int(i) for i in held}
-    unknown = [int(i) for i in ids if int(i) % 200 not in lookup]
-    if unknown:
-        fail(f"{describe}: sampled a transition numbered {unknown[0]} that the buffer no longer "
-             f"holds (it holds the {held.size} newest: numbers {held.min() % 200}..."
-             f"{held.max() % 200}). When full, each add overwrites the oldest transition",
-             "samples_overwritten_transitions")
-    index = np.array([lookup[int(i) % 200] for i in ids])
-    for key, want in (("actions", index % 3), ("rewards", index / 10),
-                      ("terminated", np.isin(index % 4, (1, 3))),
-                      ("truncated", np.isin(index % 4, (2, 3)))):
+    auto = truth["autoreset"][steps, envs]
+    if auto.any():
+        r = int(np.argmax(auto))
+        fail(f"{describe}: sampled row {r} is sub-env {envs[r]}'s autoreset step at call "
+             f"{steps[r] + 1}: that call only reset the sub-env (it ignored the action, its "
+             "reward is 0), so it is not a transition. Mark it when it is added (autoreset[i] "
+             "is True) and never sample it", "stores_the_autoreset_step")
+    for key in ("actions", "rewards", "terminated", "truncated"):
+        want = truth[key][steps, envs].astype(np.float64)
         got = arrays[key].astype(np.float64)
-        if not np.allclose(got, np.asarray(want, dtype=np.float64), atol=1e-5):
-            row = int(np.argmax(~np.isclose(got, np.asarray(want, dtype=np.float64),
-                                            atol=1e-5)))
-            swapped = key in ("terminated", "truncated") and np.array_equal(
-                arrays["terminated" if key == "truncated" else "truncated"].astype(bool),
-                np.asarray(want, dtype=bool))
-            merged = key == "terminated" and np.array_equal(
-                arrays[key].astype(bool), np.isin(index % 4, (1, 2, 3)))
-            fail(f"{describe}: sampled row {row} (transition {index[row]}) has {key} = "
-                 f"{arrays[key][row]}, but that transition was added with {key} = {want[row]}" +
-                 (": terminated and truncated are swapped" if swapped else
-                  ": it stores terminated | truncated as terminated; keep them apart, a time "
-                  "limit is not a terminal state" if merged else ""),
-                 "flags_swapped" if swapped else
-                 "truncation_stored_as_termination" if merged else f"wrong_{key}")
+        if np.allclose(got, want, atol=1e-5, rtol=1e-6):
+            continue
+        r = int(np.argmax(~np.isclose(got, want, atol=1e-5, rtol=1e-6)))
+        other = "terminated" if key == "truncated" else "truncated"
+        swapped = key in ("terminated", "truncated") and np.array_equal(
+            arrays[other].astype(bool), truth[key][steps, envs])
+        merged = key == "terminated" and np.array_equal(
+            arrays[key].astype(bool), (truth["terminated"] | truth["truncated"])[steps, envs])
+        fail(f"{describe}: sampled row {r} (sub-env {envs[r]} at call {steps[r] + 1}) has "
+             f"{key} = {arrays[key][r]}, but that step was added with {key} = "
+             f"{truth[key][steps[r], envs[r]]}" +
+             (": terminated and truncated are swapped" if swapped else
+              ": it stores terminated | truncated as terminated; keep them apart, a time "
+              "limit is not a terminal state" if merged else ""),
+             "flags_swapped" if swapped else
+             "truncation_stored_as_termination" if merged else f"wrong_{key}")
+    return entry
 
 
-def run_buffer_wraparound(cls: Callable, seed: int, capacity: int, n_added: int,
+def held_transitions(truth: dict, capacity: int, n_calls: int) -> tuple[np.ndarray, np.ndarray]:
+    """The calls a buffer holds after ``n_calls`` adds, and the entries among them that are
+    transitions (as ``t * n_envs + e``)."""
+    n_envs = truth["actions"].shape[1]
+    held = np.arange(max(0, n_calls - capacity), n_calls)
+    entries = np.array([t * n_envs + e for t in held for e in range(n_envs)
+                        if not truth["autoreset"][t, e]], np.int64)
+    return held, entries
+
+
+# What a sample can show of a wrong length: a more precise name for the same mistake.
+_SAMPLED_EVIDENCE = ("stores_the_autoreset_step", "samples_the_row_after_the_newest",
+                     "samples_overwritten_transitions")
+
+
+def run_buffer_wraparound(cls: Callable, seed: int, capacity: int, n_envs: int, n_calls: int,
                           obs_shape: tuple, dtype, describe: str) -> int:
-    """Add ``n_added`` numbered transitions one by one (checking len after each), then sample
-    and test which transitions come back, and how often."""
-    script = []
-    for i in range(n_added):
-        script.append(numbered_transition(i, obs_shape, dtype))
-        script.append(["len"])
-    # The lengths first, on their own: a wrong length can make sampling crash.
-    results = script_buffer(cls, capacity, obs_shape, dtype, seed, script, describe)["results"]
-    lengths = [results[2 * i + 1] for i in range(n_added)]
-    want_lengths = [min(i + 1, capacity) for i in range(n_added)]
-    if [int(x) if isinstance(x, (int, np.integer)) else x for x in lengths] != want_lengths:
-        k = next(i for i, (a, b) in enumerate(zip(lengths, want_lengths, strict=True))
-                 if a != b)
-        fail(f"{describe}: len(buffer) is {lengths[k]} after {k + 1} adds, expected "
-             f"{want_lengths[k]}: it counts the transitions held, at most capacity={capacity}",
-             "wrong_len")
+    """Add ``n_calls`` numbered vector steps (checking what add returns and len after each),
+    then sample and test which transitions come back, and how often."""
+    script, truth = vector_stream(n_calls, n_envs, obs_shape, dtype)
+    steps = []
+    for s in script:
+        steps += [s, ["len"]]
+    # The adds and lengths first, on their own: a wrong length can make sampling crash.
+    results = script_buffer(cls, capacity, n_envs, obs_shape, dtype, seed, steps,
+                            describe)["results"]
+    wrong_len = None
+    for t in range(n_calls):
+        added, length = results[2 * t], results[2 * t + 1]
+        want_added = int((~truth["autoreset"][t]).sum())
+        if isinstance(added, bool) or not isinstance(added, (int, np.integer)) or \
+                int(added) != want_added:
+            fail(f"{describe}: add returned {added!r} at call {t + 1} (autoreset = "
+                 f"{truth['autoreset'][t].astype(int).tolist()}); return the number of "
+                 f"transitions it added, {want_added}: the sub-envs not at their autoreset "
+                 "step", "wrong_count_returned")
+        held, entries = held_transitions(truth, capacity, t + 1)
+        if isinstance(length, bool) or not isinstance(length, (int, np.integer)) or \
+                int(length) != entries.size:
+            wrong_len = (f"{describe}: len(buffer) is {length!r} after {t + 1} adds, expected "
+                         f"{entries.size}: it counts the transitions held, the sub-envs' steps "
+                         f"in the last capacity={capacity} calls that are not autoreset steps",
+                         "wrong_len")
+            break
     batch, n_batches = 500, 8
-    script += [["sample", batch] for _ in range(n_batches)]
-    results = script_buffer(cls, capacity, obs_shape, dtype, seed, script, describe)["results"]
-    held = np.arange(max(0, n_added - capacity), n_added)
-    ids = []
-    for sample in results[2 * n_added:]:
-        got, arrays = sampled_ids(sample, describe, batch, obs_shape, dtype)
-        check_rows(got, arrays, describe, held)
-        ids.append(np.array([int(i) % 200 for i in got]))
-    ids = np.concatenate(ids)
-    counts = np.array([(ids == h % 200).sum() for h in held])
-    freq = counts / ids.size
-    p = 1.0 / held.size
-    se = math.sqrt(p * (1 - p) / ids.size)
+    steps += [["sample", batch] for _ in range(n_batches)]
+    try:
+        results = script_buffer(cls, capacity, n_envs, obs_shape, dtype, seed, steps,
+                                describe)["results"]
+        held, entries = held_transitions(truth, capacity, n_calls)
+        seen = []
+        for sample in results[2 * n_calls:]:
+            ids, nexts, arrays = sampled_ids(sample, describe, batch, obs_shape, dtype, n_envs)
+            seen.append(check_rows(ids, nexts, arrays, describe, truth, held, n_envs))
+    except CheckFailure as failure:
+        if wrong_len is None or failure.mistake in _SAMPLED_EVIDENCE:
+            raise
+        fail(*wrong_len)
+    if wrong_len is not None:
+        fail(*wrong_len)
+    seen = np.concatenate(seen)
+    counts = np.array([(seen == k).sum() for k in entries])
+    freq = counts / seen.size
+    p = 1.0 / entries.size
+    se = math.sqrt(p * (1 - p) / seen.size)
     worst = int(np.argmax(np.abs(freq - p)))
     if abs(freq[worst] - p) > Z_TOL * se:
-        shown = ", ".join(f"{int(h)}: {f:.3f}" for h, f in zip(held, freq, strict=True))
-        fail(f"{describe}: over {ids.size} sampled rows, transition {int(held[worst])} came "
-             f"back with frequency {freq[worst]:.3f}, but each of the {held.size} held should "
-             f"come back with 1/{held.size} = {p:.3f} (within {Z_TOL:g} standard errors, "
-             f"{Z_TOL * se:.3f}). Frequencies: {shown}. Sample indexes uniformly from all the "
-             "transitions held, rng.integers(0, len(self), size=batch_size)" +
-             (", not only the newest" if freq[-1] > 1.3 * p or
-              (freq == 0).any() and freq[0] == 0 else ""),
+        t, e = divmod(int(entries[worst]), n_envs)
+        newest = freq[entries // n_envs == held.max()].mean()
+        fail(f"{describe}: over {seen.size} sampled rows, sub-env {e}'s step at call {t + 1} "
+             f"came back with frequency {freq[worst]:.3f}, but each of the {entries.size} "
+             f"transitions held should come back with 1/{entries.size} = {p:.3f} (within "
+             f"{Z_TOL:g} standard errors, {Z_TOL * se:.3f}). Draw uniformly from all the "
+             "transitions held, for example np.flatnonzero of the mask of whole transitions "
+             "and rng.integers(0, that many, size=batch_size)" +
+             (", not only the newest" if newest > 1.3 * p or (counts == 0).any() else ""),
              "sampling_not_uniform")
     return 1
 
 
 def run_buffer_seed(cls: Callable, seed: int, describe: str) -> int:
     """Same seed, same samples; another seed, other samples."""
-    script = [numbered_transition(i, (2,), np.float32) for i in range(20)]
+    script, _ = vector_stream(12, 2, (2,), np.float32)
     script += [["sample", 16], ["sample", 16]]
-    runs = [script_buffer(cls, 32, (2,), np.float32, s, script, describe)["results"][-2:]
+    runs = [script_buffer(cls, 16, 2, (2,), np.float32, s, script, describe)["results"][-2:]
             for s in (seed, seed, seed + 1)]
 
     def ids(run):
@@ -552,8 +641,8 @@ def run_buffer_seed(cls: Callable, seed: int, describe: str) -> int:
 
     first, again, other = (ids(r) for r in runs)
     if not np.array_equal(first, again):
-        fail(f"{describe}: two buffers made with seed={seed} and given the same transitions "
-             "sampled different rows; draw from a Generator made from the seed "
+        fail(f"{describe}: two buffers made with seed={seed} and given the same steps sampled "
+             "different rows; draw from a Generator made from the seed "
              "(np.random.default_rng(seed)), kept on the buffer", "not_seeded")
     if np.array_equal(first, other):
         fail(f"{describe}: buffers made with seed={seed} and seed={seed + 1} sampled the same "
@@ -561,141 +650,74 @@ def run_buffer_seed(cls: Callable, seed: int, describe: str) -> int:
     return 1
 
 
-def run_buffer_memory(cls: Callable, seed: int, capacity: int, obs_shape: tuple,
+def run_buffer_memory(cls: Callable, seed: int, capacity: int, n_envs: int, obs_shape: tuple,
                       describe: str) -> int:
-    """uint8 frames stay uint8, in arrays allocated once; the memory is what they need."""
-    script = [numbered_transition(i, obs_shape, np.uint8) for i in range(capacity + 5)]
+    """uint8 frames stay uint8, each stored once, in arrays allocated once."""
+    script, _ = vector_stream(capacity + 5, n_envs, obs_shape, np.uint8)
     script.append(["sample", 8])
-    answer = script_buffer(cls, capacity, obs_shape, np.uint8, seed, script, describe)
-    sampled_ids(answer["results"][-1], describe, 8, obs_shape, np.uint8)
+    answer = script_buffer(cls, capacity, n_envs, obs_shape, np.uint8, seed, script, describe)
+    sampled_ids(answer["results"][-1], describe, 8, obs_shape, np.uint8, n_envs)
     before, after = answer["footprint"]
     obs_bytes = int(np.prod(obs_shape))
     grown = [name for name, info in after.items()
              if info["kind"] != "array" and info.get("length", 0) >
              before.get(name, {}).get("length", 0)]
     if grown:
-        fail(f"{describe}: `{grown[0]}` grows as transitions are added "
+        fail(f"{describe}: `{grown[0]}` grows as steps are added "
              f"({before.get(grown[0], {}).get('length', 0)} items before the first add, "
              f"{after[grown[0]]['length']} after {capacity + 5}). Allocate every field once, in "
-             "__init__, as an array of capacity rows, and write into it", "grows_a_python_list")
-    frames = [name for name, info in after.items() if info["kind"] == "array"
-              and tuple(info["shape"]) == (capacity, *obs_shape)]
-    if not frames:
-        fail(f"{describe}: no attribute is an array of shape {(capacity, *obs_shape)}; store "
-             "the observations in one array allocated in __init__, (capacity, *obs_shape)",
-             "observations_not_preallocated")
-    wide = [name for name in frames if after[name]["dtype"] != "uint8"]
-    if wide:
-        fail(f"{describe}: `{wide[0]}` holds the uint8 frames as {after[wide[0]]['dtype']}, "
-             f"{after[wide[0]]['nbytes'] // (capacity * obs_bytes)} times the memory they need; "
-             "allocate it with dtype=obs_dtype", "observations_not_in_their_dtype")
-    total = sum(info["nbytes"] for info in after.values() if info["kind"] == "array")
-    limit = capacity * (2 * obs_bytes + 64)
-    if total > limit:
-        fail(f"{describe}: the buffer's arrays take {total} bytes for {capacity} transitions "
-             f"of {obs_bytes}-byte observations; obs and next_obs as uint8 plus the scalars "
-             f"need at most {limit}", "too_much_memory")
+             "__init__, as an array, and write into it", "grows_a_python_list")
     changed = [name for name, info in after.items() if info["kind"] == "array"
                and info != before.get(name)]
     if changed:
-        fail(f"{describe}: the array `{changed[0]}` changed size as transitions were added; "
-             "allocate each field once, at construction", "arrays_reallocated")
+        fail(f"{describe}: the array `{changed[0]}` changed as steps were added; allocate each "
+             "field once, at construction", "arrays_reallocated")
+    nd = len(obs_shape)
+    frames = [name for name, info in after.items() if info["kind"] == "array"
+              and tuple(info["shape"][len(info["shape"]) - nd:]) == tuple(obs_shape)
+              and len(info["shape"]) > nd
+              and int(np.prod(info["shape"][: len(info["shape"]) - nd])) >= capacity * n_envs]
+    if not frames:
+        fail(f"{describe}: no attribute is an array of observations, shape "
+             f"{(capacity + 1, n_envs, *obs_shape)}; store them in one array allocated in "
+             "__init__", "observations_not_preallocated")
+    wide = [name for name in frames if after[name]["dtype"] != "uint8"]
+    if wide:
+        fail(f"{describe}: `{wide[0]}` holds the uint8 frames as {after[wide[0]]['dtype']}, "
+             f"{np.dtype(after[wide[0]]['dtype']).itemsize} times the memory they need; "
+             "allocate it with dtype=obs_dtype", "observations_not_in_their_dtype")
+    frame_bytes = sum(after[name]["nbytes"] for name in frames)
+    once = (capacity + 1) * n_envs * obs_bytes
+    if frame_bytes > (capacity + 2) * n_envs * obs_bytes:
+        fail(f"{describe}: the arrays of observations ({', '.join(f'`{n}`' for n in frames)}) "
+             f"take {frame_bytes} bytes, {frame_bytes / once:.1f} times the {once} that "
+             f"capacity + 1 = {capacity + 1} rows of {n_envs} observations need. A "
+             "transition's next_obs is the next row's obs: store each observation once",
+             "observations_stored_twice")
+    total = sum(info["nbytes"] for info in after.values() if info["kind"] == "array")
+    limit = (capacity + 2) * n_envs * (obs_bytes + 64)
+    if total > limit:
+        fail(f"{describe}: the buffer's arrays take {total} bytes for {capacity} calls of "
+             f"{n_envs} sub-envs with {obs_bytes}-byte observations; the observations once "
+             f"plus the scalars need at most {limit}", "too_much_memory")
     return 1
 
 
 @register("lab07.replay_buffer")
 def check_replay_buffer(replay_buffer: Callable, *, seed: int = 0) -> int:
-    """ReplayBuffer(capacity, obs_shape, obs_dtype, seed): add, sample, len."""
+    """ReplayBuffer(capacity, n_envs, obs_shape, obs_dtype, seed): add, sample, len."""
     n = 0
-    for capacity, n_added in ((6, 4), (6, 15)):
-        describe = (f"ReplayBuffer(capacity={capacity}, obs_shape=(3,), obs_dtype=float32, "
-                    f"seed={seed}) after {n_added} adds")
-        n += run_buffer_wraparound(replay_buffer, seed, capacity, n_added, (3,), np.float32,
-                                   describe)
-    n += run_buffer_seed(replay_buffer, seed, f"ReplayBuffer(capacity=32, obs_shape=(2,), "
-                                              f"seed={seed})")
-    n += run_buffer_memory(replay_buffer, seed, 40, (4, 21, 21),
-                           "ReplayBuffer(capacity=40, obs_shape=(4, 21, 21), obs_dtype=uint8)")
-    return n
-
-
-def vector_step_case(rng: np.random.Generator, n_envs: int, obs_dim: int) -> dict:
-    """One call of ``envs.step`` for ``n_envs`` sub-envs: every combination of flags, and
-    sub-envs at an autoreset step (which report both flags False and reward 0)."""
-    autoreset = np.zeros(n_envs, bool)
-    autoreset[rng.choice(n_envs, size=max(1, n_envs // 3), replace=False)] = True
-    terminated = rng.random(n_envs) < 0.4
-    truncated = rng.random(n_envs) < 0.4
-    live = np.flatnonzero(~autoreset)
-    if live.size >= 2:
-        terminated[live[0]], truncated[live[0]] = True, False
-        terminated[live[1]], truncated[live[1]] = False, True
-    rewards = rng.normal(size=n_envs)
-    terminated[autoreset] = truncated[autoreset] = False
-    rewards[autoreset] = 0.0
-    return {"obs": rng.normal(size=(n_envs, obs_dim)).astype(np.float32),
-            "actions": rng.integers(0, 3, size=n_envs),
-            "rewards": rewards, "next_obs": rng.normal(size=(n_envs, obs_dim)).astype(np.float32),
-            "terminated": terminated, "truncated": truncated, "autoreset": autoreset}
-
-
-def run_store_step(fn: Callable, step: dict, describe: str) -> None:
-    """One vector step through ``store_step`` into a recording buffer, checked add by add."""
-    args = (step["obs"], step["actions"], step["rewards"], step["next_obs"],
-            step["terminated"], step["truncated"], step["autoreset"])
-    answer, added = call(in_kernel(StoreInto(fn, args)).run, describe=describe)
-    keep = np.flatnonzero(~step["autoreset"])
-    if len(added) != keep.size:
-        extra = len(added) == len(step["actions"])
-        fail(f"{describe} added {len(added)} transitions; {keep.size} of the "
-             f"{len(step['actions'])} sub-envs made one" +
-             (": the sub-envs with autoreset[i] = True were at their autoreset step, which "
-              "only starts a new episode (their action was ignored); skip them" if extra
-              else ""), "stores_the_autoreset_step" if extra else "wrong_number_added")
-    for j, i in enumerate(keep):
-        got = added[j]
-        want = [step["obs"][i], step["actions"][i], step["rewards"][i], step["next_obs"][i],
-                step["terminated"][i], step["truncated"][i]]
-        names = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
-        for name, g, w in zip(names, got, want, strict=True):
-            if not np.allclose(np.asarray(g, dtype=np.float64), np.asarray(w, dtype=np.float64),
-                               atol=1e-6):
-                if name == "terminated" and bool(g) == bool(step["terminated"][i] |
-                                                            step["truncated"][i]):
-                    fail(f"{describe}: transition {j} (sub-env {i}) was added with terminated "
-                         "= terminated | truncated; a time limit is not a terminal state: pass "
-                         "the two flags apart", "truncation_stored_as_termination")
-                swap = {"obs": step["next_obs"][i], "next_obs": step["obs"][i],
-                        "terminated": step["truncated"][i], "truncated": step["terminated"][i]}
-                if name in swap and np.allclose(np.asarray(g, dtype=np.float64),
-                                                np.asarray(swap[name], dtype=np.float64)):
-                    fail(f"{describe}: transition {j} (sub-env {i}) was added with {name} "
-                         f"holding the step's {'next_obs' if name == 'obs' else 'obs' if name == 'next_obs' else 'truncated' if name == 'terminated' else 'terminated'}"  # noqa: E501
-                         f"; add(obs, action, reward, next_obs, terminated, truncated), in that "
-                         "order", f"{name}_swapped")
-                fail(f"{describe}: transition {j} (sub-env {i}) was added with {name} = "
-                     f"{fmt(np.asarray(g), 3)}, expected {fmt(np.asarray(w), 3)}",
-                     f"wrong_{name}")
-    if isinstance(answer, bool) or not isinstance(answer, (int, np.integer)) or \
-            int(answer) != keep.size:
-        fail(f"{describe} returned {answer!r}; return the number of transitions added, "
-             f"{keep.size}", "wrong_count_returned")
-
-
-@register("lab07.store_step")
-def check_store_step(store_step: Callable, *, seed: int = 0) -> int:
-    """store_step(buffer, obs, actions, rewards, next_obs, terminated, truncated, autoreset)."""
-    rng = np.random.default_rng(750 + seed)
-    n = 0
-    for n_envs in (6, 1):
-        step = vector_step_case(rng, n_envs, 3)
-        if n_envs == 1:
-            step["autoreset"][:] = False
-        flags = ", ".join(f"{k}={step[k].astype(int).tolist()}"
-                          for k in ("terminated", "truncated", "autoreset"))
-        describe = f"store_step(buffer, one step of {n_envs} sub-envs with {flags})"
-        run_store_step(store_step, step, describe)
-        n += 1
+    for capacity, n_envs, n_calls in ((6, 2, 4), (6, 2, 15), (5, 1, 13)):
+        describe = (f"ReplayBuffer(capacity={capacity}, n_envs={n_envs}, obs_shape=(3,), "
+                    f"obs_dtype=float32, seed={seed}) after {n_calls} calls of add, with "
+                    "episodes ending (terminated, truncated or both) and autoreset steps")
+        n += run_buffer_wraparound(replay_buffer, seed, capacity, n_envs, n_calls, (3,),
+                                   np.float32, describe)
+    n += run_buffer_seed(replay_buffer, seed, f"ReplayBuffer(capacity=16, n_envs=2, "
+                                              f"obs_shape=(2,), seed={seed})")
+    n += run_buffer_memory(replay_buffer, seed, 40, 2, (4, 21, 21),
+                           "ReplayBuffer(capacity=40, n_envs=2, obs_shape=(4, 21, 21), "
+                           "obs_dtype=uint8)")
     return n
 
 
@@ -920,7 +942,8 @@ def check_act(act: Callable, *, seed: int = 0) -> int:
 # (f) the DQN loop
 # ---------------------------------------------------------------------------------------------
 
-DQN_PARTS = ("linear_epsilon", "act", "store_step", "dqn_loss", "hard_update", "polyak_update")
+DQN_PARTS = ("linear_epsilon", "act", "ReplayBuffer.add", "dqn_loss", "hard_update",
+             "polyak_update")
 
 
 def _arg(record: dict, name: str, position: int):
@@ -985,28 +1008,28 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
     calls = answer["calls"]
     if not calls:
         reraise(answer, describe)
-        fail(f"{describe} never called linear_epsilon, act or store_step. Build dqn from this "
-             "notebook's parts: the check watches what it passes them", "loop_skips_a_part")
+        fail(f"{describe} never called linear_epsilon, act or ReplayBuffer.add. Build dqn from "
+             "this notebook's parts: the check watches what it passes them", "loop_skips_a_part")
     n_envs, total = s["n_envs"], s["total_steps"]
-    stores = [i for i, r in enumerate(calls) if r["name"] == "store_step"]
+    stores = [i for i, r in enumerate(calls) if r["name"] == "ReplayBuffer.add"]
     if not stores:
         reraise(answer, describe)
-        fail(f"{describe} never called store_step: every call of envs.step goes into the buffer "
-             "through store_step", "loop_skips_a_part")
-    # Iterations: the records from one store_step to the next.
+        fail(f"{describe} never called the add of a ReplayBuffer: every call of envs.step goes "
+             "into the notebook's ReplayBuffer through buffer.add", "loop_skips_a_part")
+    # Iterations: the records from one add to the next.
     bounds = stores + [len(calls)]
     starts = [0] + [b + 1 for b in stores[:-1]]
     iterations = [calls[a: b + 1] for a, b in zip(starts, stores, strict=True)]
     after_store = [calls[b + 1: bounds[k + 1]] for k, b in enumerate(stores)]
 
-    # 1. The env: replayed with the actions store_step was given.
+    # 1. The env: replayed with the actions add was given.
     store_records = [calls[i] for i in stores]
     actions = [_np(_arg(r, "actions", 2), np.int64) for r in store_records]
     first_obs, replay = replay_env(env_id, s.get("env_kwargs") or {}, n_envs, s["seed"],
                                    actions)
     obs0 = _np(_arg(store_records[0], "obs", 1))
     if obs0.shape != first_obs.shape or not np.allclose(obs0, first_obs, atol=1e-6):
-        fail(f"{describe}: the first store_step got obs that are not the envs' first "
+        fail(f"{describe}: the first buffer.add got obs that are not the envs' first "
              f"observations after envs.reset(seed={s['seed']}). Make the envs with lab 04's "
              "make_vector_env(env_id, n_envs, **env_kwargs) and reset them with the seed",
              "not_reset_with_the_seed")
@@ -1014,7 +1037,7 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
     steps_before = []
     for k, (record, (next_obs, rewards, term, trunc)) in enumerate(
             zip(store_records, replay, strict=True)):
-        where = f"{describe}: call {k + 1} of store_step"
+        where = f"{describe}: call {k + 1} of buffer.add"
         if k > 0:
             prev = _np(_arg(store_records[k - 1], "next_obs", 4))
             if not np.allclose(_np(_arg(record, "obs", 1)), prev, atol=1e-6):
@@ -1050,7 +1073,7 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
     for k, iteration in enumerate(iterations):
         eps_calls = [r for r in iteration if r["name"] == "linear_epsilon"]
         act_calls = [r for r in iteration if r["name"] == "act"]
-        where = f"{describe}: before call {k + 1} of store_step"
+        where = f"{describe}: before call {k + 1} of buffer.add"
         if len(act_calls) != 1:
             fail(f"{where} act was called {len(act_calls)} times; call it once per call of "
                  "envs.step, on the observations of every sub-env", "act_not_once_per_step")
@@ -1074,11 +1097,11 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
                  f"just returned {e['result']}: act with the scheduled ε",
                  "acts_with_the_wrong_epsilon")
         if not np.array_equal(_np(a["result"], np.int64), actions[k]):
-            fail(f"{where} the actions store_step got are not the ones act returned",
+            fail(f"{where} the actions buffer.add got are not the ones act returned",
                  "stores_other_actions")
         if not np.allclose(_np(_arg(a, "obs", 1)), _np(_arg(store_records[k], "obs", 1)),
                            atol=1e-6):
-            fail(f"{where} act got other observations than store_step", "acts_on_other_obs")
+            fail(f"{where} act got other observations than buffer.add", "acts_on_other_obs")
         if first_q is None:
             first_q = _arg(a, "q_net", 0)
 
@@ -1103,7 +1126,7 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
         trains = steps_after >= s["learning_starts"] and (k + 1) % s["train_freq"] == 0
         losses = [r for r in after_store[k] if r["name"] == "dqn_loss"]
         updates = [r for r in after_store[k] if r["name"] in ("hard_update", "polyak_update")]
-        where = f"{describe}: after call {k + 1} of store_step ({steps_after} environment steps)"
+        where = f"{describe}: after call {k + 1} of buffer.add ({steps_after} environment steps)"
         want_n = s["gradient_steps"] if trains else 0
         if len(losses) != want_n:
             fail(f"{where} dqn_loss was called {len(losses)} times, expected {want_n}: after "
@@ -1131,7 +1154,7 @@ def check_dqn_structure(answer: dict, describe: str, env_id: str, s: dict) -> No
                 key = _row_key(*(_np(batch[name])[i] for name in BATCH_KEYS))
                 if key not in stored:
                     fail(f"{where} dqn_loss got batch row {i}, which is not a transition that "
-                         "store_step added so far; sample the batch from the buffer it fills",
+                         "buffer.add stored so far; sample the batch from the buffer it fills",
                          "batch_not_from_the_buffer")
             if checked < 12:
                 online = _forward(_arg(loss, "q_net", 0), probe)
@@ -1243,7 +1266,7 @@ def run_dqn(dqn: Callable, env_id: str, total_steps: int, seed: int, settings: d
 
 
 @register("lab07.dqn", uses={"linear_epsilon": "lab07.linear_epsilon", "act": "lab07.act",
-                             "store_step": "lab07.store_step", "dqn_loss": "lab07.dqn_loss",
+                             "dqn_loss": "lab07.dqn_loss",
                              "hard_update": "lab07.hard_update",
                              "polyak_update": "lab07.polyak_update",
                              "ReplayBuffer": "lab07.replay_buffer"})

@@ -271,92 +271,102 @@ def fitted_q_iteration(data: dict, q, n_iterations: int, gamma: float) -> list:
 
 
 class ReplayBuffer:
-    """A circular replay pool of transitions, sampled uniformly with its own seeded Generator.
+    """A circular replay pool of a vector env's steps, sampled uniformly with its own Generator.
 
-    Every field lives in one array allocated at construction: observations in their own dtype
-    (uint8 frames stay uint8), so the pool's memory is known in advance and stays constant.
-    When full, each new transition overwrites the oldest.
+    Row ``i`` of every field holds one call of ``envs.step``, one column per sub-env: the
+    observations the envs were given, the actions, rewards and flags they returned. The
+    observation a step returned is the next row's observation, so each observation is stored
+    **once**: ``next_obs`` of row ``i`` is ``obs`` of row ``i + 1``. There are ``capacity + 1``
+    rows of observations, so that the newest step's ``next_obs`` has a row too. Every field is
+    one array allocated at construction, observations in their own dtype (uint8 frames stay
+    uint8), so the pool's memory is known in advance. When full, each new step overwrites the
+    oldest.
+
+    A sub-env at its autoreset step (gymnasium 1.x's ``NEXT_STEP`` mode: the previous call
+    ended its episode, so this call ignored its action and returned the first observation of
+    a new episode) made no transition. Its row still holds that episode's last observation,
+    which the step before needs as its ``next_obs``, but it is never sampled.
 
     Args:
-        capacity: the most transitions kept, >= 1.
-        obs_shape: the shape of one observation.
+        capacity: the most calls of ``envs.step`` kept, >= 1 (up to ``capacity * n_envs``
+            transitions).
+        n_envs: the number of sub-envs, >= 1.
+        obs_shape: the shape of one sub-env's observation.
         obs_dtype: its dtype.
         seed: seeds the sampling Generator.
     """
 
-    def __init__(self, capacity: int, obs_shape: tuple, obs_dtype=np.float32, seed: int = 0):
-        if isinstance(capacity, bool) or not isinstance(capacity, (int, np.integer)) \
-                or capacity < 1:
-            raise ValueError(f"capacity must be an int >= 1, got {capacity!r}")
-        self.capacity = int(capacity)
+    def __init__(self, capacity: int, n_envs: int, obs_shape: tuple, obs_dtype=np.float32,
+                 seed: int = 0):
+        for name, value in (("capacity", capacity), ("n_envs", n_envs)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        self.capacity, self.n_envs = int(capacity), int(n_envs)
         self.obs_shape, self.obs_dtype = tuple(obs_shape), np.dtype(obs_dtype)
         self.rng = np.random.default_rng(seed)
-        self.obs = np.zeros((self.capacity, *self.obs_shape), self.obs_dtype)
-        self.next_obs = np.zeros((self.capacity, *self.obs_shape), self.obs_dtype)
-        self.actions = np.zeros(self.capacity, np.int64)
-        self.rewards = np.zeros(self.capacity, np.float32)
-        self.terminated = np.zeros(self.capacity, bool)
-        self.truncated = np.zeros(self.capacity, bool)
-        self.position = 0  # where the next transition goes
-        self.size = 0
+        rows, n = self.capacity + 1, self.n_envs
+        self.obs = np.zeros((rows, n, *self.obs_shape), self.obs_dtype)
+        self.actions = np.zeros((rows, n), np.int64)
+        self.rewards = np.zeros((rows, n), np.float32)
+        self.terminated = np.zeros((rows, n), bool)
+        self.truncated = np.zeros((rows, n), bool)
+        # True where a row holds a whole transition: not an autoreset step, and its next row
+        # (its next_obs) still there.
+        self.valid = np.zeros((rows, n), bool)
+        self.position = 0  # the row of the next step
 
     def __len__(self) -> int:
-        """The number of transitions held, at most ``capacity``."""
-        return self.size
+        """The number of transitions held (autoreset steps are not transitions)."""
+        return int(self.valid.sum())
 
-    def add(self, obs, action: int, reward: float, next_obs, terminated: bool,
-            truncated: bool) -> None:
-        """Store one transition, overwriting the oldest when the pool is full."""
+    def add(self, obs, actions, rewards, next_obs, terminated, truncated, autoreset) -> int:
+        """Store one call of ``envs.step``, overwriting the oldest when the pool is full.
+
+        Args:
+            obs: ``(n_envs, *obs_shape)``, what the envs were given: the previous call's
+                ``next_obs`` (or the observations of ``reset``).
+            actions, rewards, next_obs, terminated, truncated: what the call took and returned,
+                ``(n_envs, ...)`` each.
+            autoreset: ``(n_envs,)`` bool, True for the sub-envs at their autoreset step (the
+                previous call's ``terminated | truncated``).
+
+        Returns:
+            The number of transitions added: the sub-envs not at their autoreset step.
+        """
         obs, next_obs = np.asarray(obs), np.asarray(next_obs)
-        if obs.shape != self.obs_shape or next_obs.shape != self.obs_shape:
+        want = (self.n_envs, *self.obs_shape)
+        if obs.shape != want or next_obs.shape != want:
             raise ValueError(f"obs {obs.shape} and next_obs {next_obs.shape} must have the "
-                             f"buffer's obs_shape {self.obs_shape}")
+                             f"shape (n_envs, *obs_shape) = {want}")
+        autoreset = np.asarray(autoreset, dtype=bool)
         i = self.position
-        self.obs[i], self.next_obs[i] = obs, next_obs
-        self.actions[i], self.rewards[i] = action, reward
+        j = (i + 1) % (self.capacity + 1)
+        self.obs[i], self.obs[j] = obs, next_obs
+        self.actions[i], self.rewards[i] = actions, rewards
         self.terminated[i], self.truncated[i] = terminated, truncated
-        self.position = (i + 1) % self.capacity
-        self.size = min(self.size + 1, self.capacity)
+        self.valid[i] = ~autoreset
+        self.valid[j] = False  # row j now holds only an observation: its old step is gone
+        self.position = j
+        return int((~autoreset).sum())
 
     def sample(self, batch_size: int) -> dict:
         """``batch_size`` transitions drawn uniformly, with replacement, from those held.
 
         Returns:
-            A dict with the keys of ``BATCH_KEYS``, numpy arrays with ``batch_size`` rows, in
-            the stored dtypes.
+            A dict with the keys of ``BATCH_KEYS``, numpy arrays with ``batch_size`` rows
+            (``obs`` and ``next_obs`` of shape ``(batch_size, *obs_shape)``), in the stored
+            dtypes.
         """
         if len(self) == 0:
-            raise ValueError("the buffer is empty: add transitions before sampling")
-        rows = self.rng.integers(0, self.size, size=batch_size)
-        return {"obs": self.obs[rows], "actions": self.actions[rows],
-                "rewards": self.rewards[rows], "next_obs": self.next_obs[rows],
-                "terminated": self.terminated[rows], "truncated": self.truncated[rows]}
-
-def store_step(buffer: ReplayBuffer, obs, actions, rewards, next_obs, terminated, truncated,
-               autoreset) -> int:
-    """Add one vector-env step to ``buffer``: one transition per sub-env, except autoreset steps.
-
-    In gymnasium 1.x's ``NEXT_STEP`` mode a sub-env whose episode ended at the previous call
-    ignores its action at this call and returns the first observation of a new episode: that is
-    not a transition. ``autoreset[i]`` is True for those sub-envs (it is the previous call's
-    ``terminated | truncated``).
-
-    Args:
-        buffer: the replay buffer.
-        obs, actions, rewards, next_obs, terminated, truncated, autoreset: the ``(n_envs, ...)``
-            arrays of one call of ``envs.step``: ``obs`` what the envs were given, the rest
-            what they returned, and ``autoreset`` as above.
-
-    Returns:
-        The number of transitions added.
-    """
-    added = 0
-    for i in range(len(actions)):
-        if autoreset[i]:
-            continue
-        buffer.add(obs[i], actions[i], rewards[i], next_obs[i], terminated[i], truncated[i])
-        added += 1
-    return added
+            raise ValueError("the buffer holds no transition: add steps before sampling")
+        held = np.flatnonzero(self.valid)  # flat indexes row * n_envs + env
+        rows, envs = np.divmod(held[self.rng.integers(0, held.size, size=batch_size)],
+                               self.n_envs)
+        next_rows = (rows + 1) % (self.capacity + 1)
+        return {"obs": self.obs[rows, envs], "actions": self.actions[rows, envs],
+                "rewards": self.rewards[rows, envs], "next_obs": self.obs[next_rows, envs],
+                "terminated": self.terminated[rows, envs],
+                "truncated": self.truncated[rows, envs]}
 
 
 def hard_update(target: nn.Module, online: nn.Module) -> None:
@@ -448,8 +458,8 @@ def dqn(env_id: str, total_steps: int, n_envs: int = 1, buffer_size: int = 100_0
         progress: bool = True) -> DQNResult:
     """DQN (Mnih et al. 2015), and Double DQN with ``double=True``, on a vector env.
 
-    Built from the notebook's parts: ``linear_epsilon`` and ``act`` to act, ``store_step`` to
-    fill the ``ReplayBuffer``, ``dqn_loss`` on sampled batches, ``hard_update`` (``tau = 1``)
+    Built from the notebook's parts: ``linear_epsilon`` and ``act`` to act, a ``ReplayBuffer``
+    of ``buffer_size`` transitions, ``dqn_loss`` on sampled batches, ``hard_update`` (``tau = 1``)
     or ``polyak_update`` for the target network. Steps are counted in environment steps,
     ``n_envs`` per call of ``envs.step`` (an autoreset step is not one).
 
@@ -483,7 +493,8 @@ def dqn(env_id: str, total_steps: int, n_envs: int = 1, buffer_size: int = 100_0
     for p in target_net.parameters():
         p.requires_grad_(False)
     optimizer = torch.optim.Adam(q_net.parameters(), lr=lr)
-    buffer = ReplayBuffer(buffer_size, space.shape, space.dtype, seed=seed)
+    buffer = ReplayBuffer(max(1, buffer_size // n_envs), n_envs, space.shape, space.dtype,
+                          seed=seed)
     history = {k: [] for k in ("steps", "episode_return", "episode_length", "epsilon",
                                "loss_steps", "loss")}
     obs, _ = envs.reset(seed=seed)
@@ -496,8 +507,7 @@ def dqn(env_id: str, total_steps: int, n_envs: int = 1, buffer_size: int = 100_0
         epsilon = linear_epsilon(steps, eps_start, eps_end, eps_duration)
         actions = act(q_net, obs, epsilon, rng)
         next_obs, rewards, terminated, truncated, _ = envs.step(actions)
-        added = store_step(buffer, obs, actions, rewards, next_obs, terminated, truncated,
-                           autoreset)
+        added = buffer.add(obs, actions, rewards, next_obs, terminated, truncated, autoreset)
         real = ~autoreset
         episode_return += np.where(real, rewards, 0.0)
         episode_length += real
