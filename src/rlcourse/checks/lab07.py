@@ -672,11 +672,11 @@ def run_buffer_memory(cls: Callable, seed: int, capacity: int, n_envs: int, obs_
     if changed:
         fail(f"{describe}: the array `{changed[0]}` changed as steps were added; allocate each "
              "field once, at construction", "arrays_reallocated")
-    nd = len(obs_shape)
+    n_dims = len(obs_shape)
     frames = [name for name, info in after.items() if info["kind"] == "array"
-              and tuple(info["shape"][len(info["shape"]) - nd:]) == tuple(obs_shape)
-              and len(info["shape"]) > nd
-              and int(np.prod(info["shape"][: len(info["shape"]) - nd])) >= capacity * n_envs]
+              and tuple(info["shape"][len(info["shape"]) - n_dims:]) == tuple(obs_shape)
+              and len(info["shape"]) > n_dims
+              and int(np.prod(info["shape"][: len(info["shape"]) - n_dims])) >= capacity * n_envs]
     if not frames:
         fail(f"{describe}: no attribute is an array of observations, shape "
              f"{(capacity + 1, n_envs, *obs_shape)}; store them in one array allocated in "
