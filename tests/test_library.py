@@ -177,6 +177,32 @@ def test_learning_curve_labels_steps_and_draws_a_band_for_several_runs():
         plot_learning_curve([0, 1], [1, 2, 3])
 
 
+def test_video_frames_keep_float_brightness_and_are_padded_not_resized(tmp_path):
+    import imageio.v2 as imageio
+
+    from rlcourse.video import as_video_frames, show_video
+
+    unit = np.full((2, 5, 7, 3), 0.5)  # MinAtar renders floats in [0, 1]
+    frames = as_video_frames(unit)
+    assert frames.dtype == np.uint8 and frames.shape == (2, 6, 8, 3)
+    assert (frames[:, :5, :7] == 128).all() and (frames[:, 5:, :] == 0).all()
+    assert (as_video_frames(np.full((1, 2, 2, 3), 200.0)) == 200).all()
+    atari = np.random.default_rng(0).integers(0, 256, size=(4, 210, 160, 3), dtype=np.uint8)
+    assert as_video_frames(atari).shape == atari.shape
+    with pytest.raises(ValueError, match="NaN"):
+        as_video_frames(np.full((1, 2, 2, 3), np.nan))
+    # The encoded video keeps Atari's size: decode it and look.
+    import base64
+    import re
+
+    html = show_video(atari, fps=30).data
+    data = base64.b64decode(re.search(r"base64,([^\"]+)", html).group(1))
+    path = tmp_path / "atari.mp4"
+    path.write_bytes(data)
+    decoded = imageio.mimread(path)
+    assert np.asarray(decoded[0]).shape == (210, 160, 3) and len(decoded) == 4
+
+
 @pytest.mark.slow
 def test_mujoco_episode_renders_headless_to_an_inline_mp4():
     from rlcourse.video import record_episode, show_video

@@ -16,7 +16,38 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-__all__ = ["record_episode", "show_video", "play"]
+__all__ = ["as_video_frames", "record_episode", "show_video", "play"]
+
+
+def as_video_frames(frames) -> np.ndarray:
+    """RGB frames as an H.264 encoder takes them: uint8, with even height and width.
+
+    Float frames are read as intensities in ``[0, 1]`` when none exceeds 1 (MinAtar renders
+    that way), else as ``[0, 255]``; casting them straight to uint8 would turn ``[0, 1]`` into
+    black. An odd height or width gets one black row or column (H.264's 4:2:0 chroma needs even
+    sizes), so frames are padded, never resized (Atari's 210 x 160 stays as it is).
+
+    Args:
+        frames: ``(T, height, width, 3)``, uint8 or float.
+
+    Returns:
+        ``(T, height', width', 3)`` uint8, ``height'`` and ``width'`` even.
+    """
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3:
+        raise ValueError(f"frames must have shape (T, height, width, 3), got {frames.shape}")
+    if np.issubdtype(frames.dtype, np.floating) or frames.dtype == bool:
+        values = frames.astype(np.float64)
+        if not np.isfinite(values).all():
+            raise ValueError("frames hold NaN or infinite values")
+        scale = 255.0 if values.size and values.max() <= 1.0 else 1.0
+        frames = np.clip(np.rint(values * scale), 0, 255).astype(np.uint8)
+    elif frames.dtype != np.uint8:
+        frames = np.clip(frames, 0, 255).astype(np.uint8)
+    pad_h, pad_w = frames.shape[1] % 2, frames.shape[2] % 2
+    if pad_h or pad_w:
+        frames = np.pad(frames, ((0, 0), (0, pad_h), (0, pad_w), (0, 0)))
+    return frames
 
 
 def record_episode(
@@ -72,14 +103,14 @@ def _record(env_id, policy, seed, max_steps, env_kwargs) -> tuple[np.ndarray, fl
                 break
     finally:
         env.close()
-    return np.stack(frames).astype(np.uint8), total, ending
+    return as_video_frames(np.stack(frames)), total, ending
 
 
 def show_video(frames: np.ndarray, fps: int = 30, width: int = 360):
     """Encode frames as an H.264 MP4 and return an inline HTML ``<video>`` element.
 
     Args:
-        frames: ``(T, height, width, 3)`` uint8.
+        frames: ``(T, height, width, 3)``, uint8 or float (see :func:`as_video_frames`).
         fps: frames per second of playback.
         width: display width in pixels.
 
@@ -89,13 +120,12 @@ def show_video(frames: np.ndarray, fps: int = 30, width: int = 360):
     import imageio.v2 as imageio
     from IPython.display import HTML
 
-    frames = np.asarray(frames)
-    if frames.ndim != 4 or frames.shape[-1] != 3:
-        raise ValueError(f"frames must have shape (T, height, width, 3), got {frames.shape}")
+    frames = as_video_frames(frames)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "episode.mp4")
-        imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", macro_block_size=16,
-                         ffmpeg_log_level="error")
+        # macro_block_size=1: imageio would otherwise resize to multiples of 16.
+        imageio.mimwrite(path, list(frames), fps=fps, codec="libx264", macro_block_size=1,
+                         pixelformat="yuv420p", ffmpeg_log_level="error")
         with open(path, "rb") as f:
             data = base64.b64encode(f.read()).decode("ascii")
     return HTML(
