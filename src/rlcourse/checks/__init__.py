@@ -441,7 +441,8 @@ def _run_once(name: str, fns: tuple, seed: int, hidden: bool) -> Verdict:
             f"{name}/check_could_not_finish",
         )
     n_cases = int(n_cases or 0)
-    return Verdict(name, True, f"{n_cases} cases passed", n_cases, hidden)
+    cases = f"{n_cases} case{'' if n_cases == 1 else 's'}"
+    return Verdict(name, True, f"{cases} passed", n_cases, hidden)
 
 
 def check(name: str, *fns: Callable, seed: int = 0, hidden: bool = False) -> None:
