@@ -216,3 +216,31 @@ def test_mujoco_episode_renders_headless_to_an_inline_mp4():
     assert html.startswith("<video") and "data:video/mp4;base64," in html
     with pytest.raises(TypeError, match="env_id must be a gymnasium id"):
         record_episode(gym.make("CartPole-v1"), lambda obs: 0)
+
+
+def test_run_many_gives_each_task_the_answer_it_gives_alone_in_order():
+    """Parallel runs (in spawned processes) answer exactly what serial ones do, task by task."""
+    from rlcourse import run_many
+
+    tasks = [{"n_states": 4 + k, "n_actions": 2, "seed": k} for k in range(3)]
+    parallel = run_many(TabularMDP.random, tasks, workers=2)
+    serial = run_many(TabularMDP.random, tasks, workers=1)
+    assert len(parallel) == len(serial) == 3
+    for (a, wall, cpu), (b, _, _), task in zip(parallel, serial, tasks, strict=True):
+        assert a.n_states == task["n_states"] and wall >= 0 and cpu >= 0
+        np.testing.assert_array_equal(a.P, b.P)
+        np.testing.assert_array_equal(a.R, b.R)
+
+
+def test_episode_logs_become_curves_and_a_sample_efficiency():
+    from rlcourse.plotting import binned_returns, fill_gaps, steps_to
+
+    curve = binned_returns([5, 8, 25, 39], [1.0, 3.0, 10.0, 20.0], np.array([0, 10, 20, 30, 40]))
+    np.testing.assert_allclose(curve, [2.0, np.nan, 10.0, 20.0])
+    np.testing.assert_allclose(fill_gaps(curve), [2.0, 2.0, 10.0, 20.0])
+    np.testing.assert_allclose(fill_gaps([np.nan, 4.0, np.nan]), [4.0, 4.0, 4.0])
+    returns = [100.0] * 5 + [500.0] * 12
+    ends = np.arange(1, 18) * 20
+    # The 10 returns ending at episode 15 (index 14) are the first to average >= 475.
+    assert steps_to(ends, returns) == ends[14]
+    assert steps_to(ends, [100.0] * 17) is None and steps_to(ends[:3], returns[:3]) is None

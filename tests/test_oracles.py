@@ -76,6 +76,56 @@ def test_the_recorded_answers_are_what_the_oracles_give_now():
     assert result.returncode == 0, (result.stdout + result.stderr)[-3000:]
 
 
+def test_an_answer_is_found_from_inputs_another_cpu_rounded_differently():
+    """A visible check computes its oracle's inputs on the student's machine, where a
+    network's outputs or a linear solve may differ in their last bits from the release
+    machine's. The lookup must still find the answer, and must never find another case's."""
+    import numpy as np
+
+    from rlcourse.checks.oracles import _key, _matches
+
+    rng = np.random.default_rng(0)
+    values, q32 = rng.normal(size=(6, 3)), rng.normal(size=40).astype(np.float32)
+    args = (values, q32, 0.99, 3, "mask")
+    key, fingerprint = _key("lab00.case", args)
+    nudged = (values * (1 + 2e-16), np.nextafter(q32, np.float32(np.inf)), 0.99 + 1e-16, 3,
+              "mask")
+    key2, fingerprint2 = _key("lab00.case", nudged)
+    assert key2 == key and _matches(fingerprint, fingerprint2)
+    other_seed = (rng.normal(size=(6, 3)), q32, 0.99, 3, "mask")
+    key3, fingerprint3 = _key("lab00.case", other_seed)
+    assert key3 == key and not _matches(fingerprint, fingerprint3)
+    one_entry = (values + np.eye(6, 3) * 1e-3, q32, 0.99, 3, "mask")
+    assert not _matches(fingerprint, _key("lab00.case", one_entry)[1])
+    for changed in ((values, q32, 0.99, 4, "mask"), (values, q32, 0.99, 3, "cut"),
+                    (values[:-1], q32, 0.99, 3, "mask"), (values, q32.astype(float), 0.99, 3,
+                                                          "mask")):
+        assert _key("lab00.case", changed)[0] != key
+    assert _key("lab00.other", args)[0] != key
+
+
+def test_recorded_data_is_compared_up_to_rounding_but_no_further():
+    """``make export``'s staleness check allows another CPU's rounding in the recorded
+    values; a changed shape, dtype, integer, string, key or a real numeric change is stale."""
+    import numpy as np
+
+    from rlcourse.bridge import encode
+    from rlcourse.checks.oracles import _equivalent
+
+    x = np.linspace(0.1, 1.0, 7)
+    same = {"q": encode(x), "n": 3, "v": 0.3, "name": "lab",
+            "t": encode(x.astype(np.float32))}
+    assert _equivalent(same, {**same, "q": encode(x * (1 + 4e-16)), "v": 0.3 + 5e-17,
+                              "t": encode(np.nextafter(x.astype(np.float32), np.float32(2)))})
+    for changed in ({**same, "q": encode(x * (1 + 1e-4))}, {**same, "q": encode(x[:-1])},
+                    {**same, "q": encode(x.astype(np.float32))}, {**same, "n": 4},
+                    {**same, "v": 0.31}, {**same, "name": "lab2"}, {"q": same["q"]},
+                    {**same, "n": 3.0}, {**same, "t": encode(x.astype(np.float32) * 1.001)}):
+        assert not _equivalent(same, changed), changed
+    ints = encode(np.arange(5))
+    assert not _equivalent(ints, encode(np.arange(5) + np.eye(5, dtype=int)[0]))
+
+
 @pytest.mark.parametrize("lab", RECORDED)
 def test_without_the_hidden_checks_the_visible_checks_judge_as_the_grader_does(lab, tmp_path):
     """The reference passes every visible check from the recorded answers alone, and each

@@ -1,5 +1,7 @@
-"""The course's plots: learning curves with the x-axis in environment steps, and value maps of
-a gridworld with the greedy action in each cell."""
+"""The course's plots: learning curves with the x-axis in environment steps, value maps of a
+gridworld with the greedy action in each cell, and the helpers the lectures and labs share to
+turn per-episode logs into curves (:func:`binned_returns`, :func:`fill_gaps`, :func:`steps_to`)
+and to draw a labelled grid of scores (:func:`heatmap`)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,91 @@ import numpy as np
 if TYPE_CHECKING:
     from rlcourse.mdp import TabularMDP
 
-__all__ = ["ARROWS", "plot_learning_curve", "plot_values"]
+__all__ = ["ARROWS", "binned_returns", "fill_gaps", "heatmap", "panels", "plot_learning_curve",
+           "plot_values", "steps_to"]
+
+
+def panels(n: int = 1, width: float = 6.0, height: float = 3.8):
+    """A figure with a row of ``n`` axes, each ``width`` x ``height`` inches; the axes come as
+    an array even when ``n = 1``."""
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, n, figsize=(width * n, height), constrained_layout=True)
+    return fig, np.atleast_1d(axes)
+
+
+def binned_returns(end_steps, returns, edges) -> np.ndarray:
+    """The mean return of the episodes that ended in each bin of environment steps.
+
+    Args:
+        end_steps: ``(n_episodes,)`` the environment step at which each episode ended.
+        returns: ``(n_episodes,)`` their returns.
+        edges: ``(n_bins + 1,)`` increasing bin edges; an episode ending before the first
+            inner edge counts in the first bin, one after the last in the last.
+
+    Returns:
+        ``(n_bins,)``, NaN for a bin in which no episode ended.
+    """
+    end_steps, returns = np.asarray(end_steps, float), np.asarray(returns, float)
+    if end_steps.shape != returns.shape:
+        raise ValueError(f"end_steps and returns must have the same shape, got "
+                         f"{end_steps.shape} and {returns.shape}")
+    which = np.digitize(end_steps, np.asarray(edges, float)[1:-1])
+    counts = np.bincount(which, minlength=len(edges) - 1)
+    sums = np.bincount(which, weights=returns, minlength=len(edges) - 1)
+    return np.where(counts > 0, sums / np.maximum(counts, 1), np.nan)
+
+
+def fill_gaps(curve) -> np.ndarray:
+    """A binned curve with each empty bin (NaN) given the value of the last bin before it
+    that had one; leading empty bins take the first value (0 if there is none)."""
+    curve = np.array(curve, dtype=float)
+    finite = np.flatnonzero(np.isfinite(curve))
+    if finite.size == 0:
+        return np.zeros_like(curve)
+    last = np.maximum.accumulate(np.where(np.isfinite(curve), np.arange(curve.size), -1))
+    return np.where(last >= 0, curve[np.maximum(last, 0)], curve[finite[0]])
+
+
+def steps_to(end_steps, returns, threshold: float = 475.0, window: int = 10) -> int | None:
+    """Sample efficiency: the environment step at the first episode end where the last
+    ``window`` returns average at least ``threshold``, or None if that never happens."""
+    returns = np.asarray(returns, dtype=float)
+    if len(returns) < window:
+        return None
+    running = np.convolve(returns, np.ones(window) / window, mode="valid")
+    hits = np.flatnonzero(running >= threshold)
+    return None if hits.size == 0 else int(np.asarray(end_steps)[hits[0] + window - 1])
+
+
+def heatmap(ax, grid, columns, rows, title: str, *, mark=None, mark_label: str = "",
+            xlabel: str = "GAE λ", ylabel: str = "discount γ used in training", fmt: str = ".0f"):
+    """``grid[i, j]`` drawn for row ``rows[i]`` and column ``columns[j]``, each cell labelled
+    with its value (dark text on bright cells); ``mark = (column, row)`` outlines one cell in
+    red, with ``mark_label`` in a legend below."""
+    grid = np.asarray(grid, dtype=float)
+    image = ax.imshow(grid, cmap="viridis", origin="lower", aspect="auto")
+    low, high = np.nanmin(grid), np.nanmax(grid)
+    for i in range(len(rows)):
+        for j in range(len(columns)):
+            bright = grid[i, j] > low + 0.6 * (high - low)
+            ax.text(j, i, format(grid[i, j], fmt), ha="center", va="center", fontsize=10,
+                    color="black" if bright else "white", fontweight="bold")
+    if mark is not None and mark[0] in columns and mark[1] in rows:
+        import matplotlib.pyplot as plt
+
+        j, i = list(columns).index(mark[0]), list(rows).index(mark[1])
+        ax.add_patch(plt.Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, edgecolor="red",
+                                   linewidth=2.5, label=mark_label or None))
+        if mark_label:
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), fontsize=8)
+    ax.set_xticks(range(len(columns)), [f"{x:g}" for x in columns])
+    ax.set_yticks(range(len(rows)), [f"{x:g}" for x in rows])
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(False)
+    return image
 
 
 def plot_learning_curve(

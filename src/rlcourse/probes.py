@@ -206,6 +206,15 @@ def _is_torch(x) -> bool:
     return type(x).__module__.split(".")[0] == "torch"
 
 
+def _is_module(x) -> bool:
+    """Whether ``x`` is a torch module, of torch's own classes or of a subclass defined
+    anywhere (the course's policies, a student's network)."""
+    import sys
+
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(x, torch.nn.Module)
+
+
 def _as_float_rows(x, dim: int) -> np.ndarray:
     if _is_torch(x):
         x = x.detach().cpu().numpy()
@@ -697,8 +706,8 @@ def _snapshot(value, depth: int = 0):
 
         if isinstance(value, torch.Tensor):
             return value.detach().clone()
-        if isinstance(value, torch.nn.Module):
-            return copy.deepcopy(value)
+    if _is_module(value):  # a course policy or a student's own nn.Module subclass too
+        return copy.deepcopy(value)
     if isinstance(value, (list, tuple)) and depth < 2:
         return [_snapshot(v, depth + 1) for v in value]
     if isinstance(value, dict) and depth < 2 and all(isinstance(k, str) for k in value):
@@ -779,7 +788,7 @@ class Spied(Portable):
                     raise
                 record["result"] = _snapshot(result)
                 record["after"] = {k: _snapshot(v) for k, v in bound.items()
-                                   if _is_torch(v) and callable(v)}
+                                   if _is_module(v)}
                 return result
 
             return wrapper
@@ -1155,22 +1164,33 @@ class ScriptedEnv(gym.Env):
 
 class VectorRollout(Portable):
     """``fn(envs, policy, value_net, n_steps, None, None, seed)`` on a ``SyncVectorEnv`` of
-    :class:`ScriptedEnv` (gymnasium's default ``NEXT_STEP`` autoreset), with a course policy
-    and value network built in the kernel (:func:`course_policy`, :func:`course_value`).
+    :class:`ScriptedEnv` (gymnasium's default ``NEXT_STEP`` autoreset, or ``SAME_STEP`` with
+    ``mode="same_step"``), with a course policy and value network built in the kernel
+    (:func:`course_policy`, :func:`course_value`).
 
-    Answers ``{"result": fn's answer, "events": one entry per call of envs.step: the actions
-    it was given, which sub-envs it reset instead of stepping, and what it returned}``.
+    With ``before > 0`` the first call collects ``before`` steps, and the answer is a second
+    call that continues from its ``"carry"``: ``fn(envs, policy, value_net, n_steps, None,
+    first["carry"], None)``.
+
+    Answers ``{"result": fn's (last) answer, "events": one entry per call of envs.step, over
+    both calls: the actions it was given, which sub-envs it reset instead of stepping, what it
+    returned, and the final observations of the episodes that ended there (``SAME_STEP``'s
+    ``infos["final_obs"]``; else the returned observation)}``.
     """
 
     def __init__(self, fn: Callable, scripts: list, discrete: bool, n_steps: int, seed: int,
-                 hidden: tuple = (8,)):
+                 hidden: tuple = (8,), mode: str = "next_step", before: int = 0):
         self.fn, self.scripts = fn, [[tuple(s) for s in script] for script in scripts]
         self.discrete, self.n_steps, self.seed = bool(discrete), int(n_steps), int(seed)
         self.hidden = tuple(int(h) for h in hidden)
+        if mode not in ("next_step", "same_step"):
+            fail(f"mode must be 'next_step' or 'same_step', got {mode!r}")
+        self.mode, self.before = mode, int(before)
 
     def portable_args(self) -> dict:
         return {"fn": self.fn, "scripts": self.scripts, "discrete": self.discrete,
-                "n_steps": self.n_steps, "seed": self.seed, "hidden": self.hidden}
+                "n_steps": self.n_steps, "seed": self.seed, "hidden": self.hidden,
+                "mode": self.mode, "before": self.before}
 
     def run(self) -> dict:
         from gymnasium.vector import AutoresetMode, SyncVectorEnv
@@ -1181,24 +1201,33 @@ class VectorRollout(Portable):
             def step(self, actions):
                 resetting = np.asarray(self._autoreset_envs, dtype=bool).copy()
                 obs, rewards, terminated, truncated, info = super().step(actions)
+                final = np.array(obs, dtype=np.float64, copy=True)
+                for i in np.flatnonzero(np.asarray(info.get("_final_obs", []), dtype=bool)):
+                    final[i] = info["final_obs"][i]
                 events.append({"actions": np.array(actions, copy=True),
                                "resetting": resetting, "obs": np.array(obs, copy=True),
                                "rewards": np.array(rewards, dtype=np.float64),
                                "terminated": np.array(terminated), "truncated":
-                               np.array(truncated)})
+                               np.array(truncated), "final_obs": final})
                 return obs, rewards, terminated, truncated, info
 
         def maker(i):
             return lambda: ScriptedEnv(i, self.scripts[i], self.discrete)
 
-        envs = Logged([maker(i) for i in range(len(self.scripts))],
-                      autoreset_mode=AutoresetMode.NEXT_STEP)
+        mode = (AutoresetMode.SAME_STEP if self.mode == "same_step"
+                else AutoresetMode.NEXT_STEP)
+        envs = Logged([maker(i) for i in range(len(self.scripts))], autoreset_mode=mode)
         out = 3 if self.discrete else 2
         policy = course_policy("categorical" if self.discrete else "gaussian", 3, out,
                                self.hidden, self.seed)
         value_net = course_value(3, self.hidden, self.seed)
         try:
-            result = self.fn(envs, policy, value_net, self.n_steps, None, None, self.seed)
+            if self.before > 0:
+                first = self.fn(envs, policy, value_net, self.before, None, None, self.seed)
+                carry = first.get("carry") if isinstance(first, dict) else None
+                result = self.fn(envs, policy, value_net, self.n_steps, None, carry, None)
+            else:
+                result = self.fn(envs, policy, value_net, self.n_steps, None, None, self.seed)
         finally:
             envs.close()
         return {"result": result, "events": events}
@@ -1474,3 +1503,51 @@ class BufferScript(Portable):
                 results.append(len(buffer))
         footprint.append(buffer_footprint(buffer))
         return {"results": results, "footprint": footprint}
+
+
+class ObjectScript(Portable):
+    """Instances of a student's class driven through a script in the kernel.
+
+    Each step is a list: ``["new", name, args]`` builds ``cls(*args)`` under ``name``;
+    ``["call", name, method, args]`` calls ``getattr(objects[name], method)(*args)``, where an
+    argument ``{"object": other}`` stands for the object named ``other`` and an answer that is
+    an instance of ``cls`` is kept under ``"<name>.<method>"``; ``["state", name, attrs]``
+    reads attributes (arrays copied). Answers the list of what each step gave (None for
+    "new"; a call's answer, or ``{"object": key}`` for a kept instance; a dict of attributes).
+    """
+
+    def __init__(self, cls: Callable, script: list):
+        self.cls, self.script = cls, [list(step) for step in script]
+
+    def portable_args(self) -> dict:
+        return {"cls": self.cls, "script": self.script}
+
+    def run(self) -> list:
+        objects: dict = {}
+
+        def resolve(arg):
+            if isinstance(arg, dict) and set(arg) == {"object"}:
+                return objects[arg["object"]]
+            return arg
+
+        results: list = []
+        for step in self.script:
+            kind, name = step[0], step[1]
+            if kind == "new":
+                objects[name] = self.cls(*[resolve(a) for a in step[2]])
+                results.append(None)
+            elif kind == "call":
+                answer = getattr(objects[name], step[2])(*[resolve(a) for a in step[3]])
+                if isinstance(answer, self.cls):
+                    key = f"{name}.{step[2]}"
+                    objects[key] = answer
+                    answer = {"object": key}
+                results.append(answer)
+            else:
+                state = {}
+                for attr in step[2]:
+                    value = getattr(objects[name], attr)
+                    state[attr] = np.array(value, copy=True) if isinstance(
+                        value, np.ndarray) else value
+                results.append(state)
+        return results

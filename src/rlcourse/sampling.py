@@ -133,3 +133,51 @@ class Batch(Portable):
     def n_episodes(self) -> int:
         """How many episodes (whole or cut short) the batch holds."""
         return int(self.ends.sum())
+
+
+def _one_task(fn, kwargs: dict):
+    import time
+
+    import torch
+
+    torch.set_num_threads(1)
+    start_wall, start_cpu = time.perf_counter(), time.process_time()
+    result = fn(**kwargs)
+    return result, time.perf_counter() - start_wall, time.process_time() - start_cpu
+
+
+def run_many(fn, tasks: list[dict], workers: int | None = None, desc: str = "runs") -> list:
+    """``fn(**task)`` for every task, in ``workers`` processes at once; the answers in order.
+
+    Each run gets a process of its own with one torch thread, so runs on different cores do
+    not slow each other, and a run's answer is what it would be alone: seeded runs give the
+    same numbers whatever ``workers`` is. ``fn`` must be importable by name (a function of a
+    module, such as lab 04's ``ppo``), since the workers start fresh ("spawn", the default on
+    macOS and Windows, used everywhere here so that a notebook behaves the same on each).
+
+    Args:
+        fn: the function to run.
+        tasks: keyword arguments of each call.
+        workers: processes at once; default ``min(len(tasks), os.cpu_count())``. ``1`` runs
+            in this process, with no pool.
+        desc: the progress bar's label.
+
+    Returns:
+        ``[(answer, wall seconds, CPU seconds), ...]``, one per task, in the order of
+        ``tasks``.
+    """
+    from tqdm.auto import tqdm
+
+    tasks = [dict(t) for t in tasks]
+    workers = max(1, min(len(tasks), os.cpu_count() or 1) if workers is None else int(workers))
+    if workers == 1 or len(tasks) <= 1:
+        return [_one_task(fn, t) for t in tqdm(tasks, desc=desc)]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        futures = [pool.submit(_one_task, fn, t) for t in tasks]
+        for future in tqdm(futures, desc=desc):
+            future.result()
+        return [f.result() for f in futures]

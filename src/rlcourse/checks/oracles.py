@@ -11,8 +11,16 @@ Where the hidden checks are available (the grader, the project's tests, a course
 the oracle runs. Elsewhere (a student's installed package) the answer comes from
 ``rlcourse/checks/data/labNN.json``: the outputs recorded, at release time, for every oracle
 call the visible checks make at the seeds the lab's notebook uses (``make export`` writes it;
-a test keeps it in step). An entry is keyed by a hash of the oracle's name and its inputs, and
-holds only data: numbers, arrays and messages.
+a test keeps it in step). An entry holds only data: numbers, arrays and messages.
+
+An entry is found by its inputs, which the visible check computes on the student's machine.
+Those are exact where they come from a seeded generator, but a network's outputs or a linear
+solve can differ in their last bits from one CPU to another. So an entry is keyed by a hash of
+the oracle's name and the *exact* part of its inputs (structure, strings, integers, shapes,
+dtypes), and it carries a fingerprint of the floating-point part (a few fixed random
+projections of every float, with their norm). A lookup takes the entry under its key whose
+fingerprint agrees to within ``FINGERPRINT_RTOL`` of that norm: far looser than rounding, far
+tighter than the distance between two different cases.
 
 A check asks for what it needs before it judges, so that the reference's run, which never
 takes the failure paths, records the named mistakes too. An oracle whose input depends on the
@@ -52,11 +60,70 @@ def oracle_def(name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
     return decorator
 
 
-def _key(name: str, args: tuple) -> str:
+FINGERPRINT_RTOL = 1e-5
+_PROJECTIONS = 6
+
+
+def _split(data: Any, groups: list) -> Any:
+    """The exact part of encoded data. Every finite float array is replaced by a placeholder
+    and appended to ``groups`` as float64 values; the float scalars go, together, in
+    ``groups[0]``."""
+    import numpy as np
+
+    if isinstance(data, float):
+        groups[0].append(data)
+        return "~float"
+    if isinstance(data, list):
+        return [_split(x, groups) for x in data]
+    if isinstance(data, dict):
+        if "__ndarray__" in data and np.dtype(data["dtype"]).kind in "fc":
+            from rlcourse.bridge import decode
+
+            array = np.asarray(decode(data))
+            array = array.view(array.real.dtype) if array.dtype.kind == "c" else array
+            finite = np.isfinite(array)
+            groups.append(np.where(finite, array, 0.0).astype(np.float64).ravel())
+            mask = "" if finite.all() else hashlib.sha256(
+                np.packbits(finite.ravel()).tobytes()).hexdigest()[:16]
+            return {"~ndarray": data["dtype"], "shape": data["shape"], "nonfinite": mask}
+        return {k: _split(v, groups) for k, v in data.items()}
+    return data
+
+
+def _key(name: str, args: tuple) -> tuple[str, list[list[float]]]:
+    """The hash of the exact part of ``(name, *args)``, and the fingerprint of the rest: for
+    the float scalars together and for each float array, ``_PROJECTIONS`` projections on fixed
+    random vectors and then the norm."""
+    import numpy as np
+
     from rlcourse.bridge import encode
 
-    text = json.dumps(encode((name, *args)), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
+    groups: list = [[]]
+    exact = _split(encode((name, *args)), groups)
+    text = json.dumps(exact, sort_keys=True, separators=(",", ":"))
+    fingerprint = []
+    for group in groups:
+        values = np.asarray(group, dtype=np.float64)
+        directions = np.random.default_rng(values.size).standard_normal((_PROJECTIONS,
+                                                                          values.size))
+        fingerprint.append([float(x) for x in directions @ values]
+                           + [float(np.linalg.norm(values))])
+    return hashlib.sha256(text.encode()).hexdigest()[:32], fingerprint
+
+
+def _matches(a: list[list[float]], b: list[list[float]], rtol: float = FINGERPRINT_RTOL) -> bool:
+    """Whether two fingerprints are of the same inputs, up to another CPU's rounding."""
+    if len(a) != len(b):
+        return False
+    for x, y in zip(a, b, strict=True):
+        scale = max(abs(x[-1]), abs(y[-1]))
+        if len(x) != len(y) or any(abs(u - v) > rtol * scale for u, v in zip(x, y, strict=True)):
+            return False
+    return True
+
+
+def _find(entries: list[dict], fingerprint: list[float]) -> dict | None:
+    return next((e for e in entries if _matches(e["fingerprint"], fingerprint)), None)
 
 
 def _live(name: str) -> Callable[..., Any] | None:
@@ -88,12 +155,15 @@ def oracle(name: str, *args, live_only: bool = False):
         if _RECORDING is not None and not live_only:
             from rlcourse.bridge import encode
 
-            _RECORDING.append({"key": _key(name, args), "oracle": name, "value": encode(value)})
+            key, fingerprint = _key(name, args)
+            _RECORDING.append({"key": key, "fingerprint": fingerprint, "oracle": name,
+                               "value": encode(value)})
         return value
     if live_only:
         return None
     lab = name.split(".", 1)[0]
-    entry = _recorded(lab).get("answers", {}).get(_key(name, args))
+    key, fingerprint = _key(name, args)
+    entry = _find(_recorded(lab).get("answers", {}).get(key, []), fingerprint)
     if entry is None:
         seeds = _recorded(lab).get("seeds", [])
         raise OracleMissing(
@@ -119,8 +189,11 @@ def record(lab: str, reference: dict, calls: list) -> dict:
             verdict = run_check(c.name, *(reference[a] for a in c.args), seed=c.seed)
             if not verdict.passed:
                 raise RuntimeError(f"the reference fails {c.name}: {verdict.message}")
-        answers = {item["key"]: {"oracle": item["oracle"], "value": item["value"]}
-                   for item in _RECORDING}
+        answers: dict[str, list[dict]] = {}
+        for item in _RECORDING:
+            entries = answers.setdefault(item["key"], [])
+            if _find(entries, item["fingerprint"]) is None:  # a repeated call is kept once
+                entries.append({k: item[k] for k in ("fingerprint", "oracle", "value")})
     finally:
         _RECORDING = None
     seeds = sorted({c.seed for c in calls if not c.hidden})
@@ -159,6 +232,62 @@ def build(root: Path) -> dict[str, str]:
     return out
 
 
+def _equivalent(a, b) -> bool:
+    """Whether two recorded values agree: the same structure and exact parts, with floats
+    equal up to rounding (another CPU may round a network's or a linear solve's last bits
+    differently): a relative 1e-5 for float32 arrays, 1e-6 for other floats."""
+    import math
+
+    import numpy as np
+
+    if isinstance(a, dict) and isinstance(b, dict):
+        if "__ndarray__" in a and "__ndarray__" in b:
+            from rlcourse.bridge import decode
+
+            x, y = decode(a), decode(b)
+            if x.shape != y.shape or x.dtype != y.dtype:
+                return False
+            if not np.issubdtype(x.dtype, np.inexact):
+                return bool(np.array_equal(x, y))
+            single = x.dtype.itemsize <= 4 * (2 if x.dtype.kind == "c" else 1)
+            rtol, atol = (1e-5, 1e-7) if single else (1e-6, 1e-9)
+            return bool(np.allclose(x, y, rtol=rtol, atol=atol, equal_nan=True))
+        return a.keys() == b.keys() and all(_equivalent(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_equivalent(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float):
+        return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9) or (a != a and b != b)
+    return type(a) is type(b) and a == b
+
+
+def _same_data(path: Path, text: str) -> bool:
+    """Whether the file at ``path`` records what ``text`` does, up to rounding."""
+    if not path.exists():
+        return False
+    old = path.read_text(encoding="utf-8")
+    if old == text:
+        return True
+    try:
+        old_data, new_data = json.loads(old), json.loads(text)
+    except ValueError:
+        return False
+    if {k: v for k, v in old_data.items() if k != "answers"} != \
+            {k: v for k, v in new_data.items() if k != "answers"}:
+        return False
+    old_answers, new_answers = old_data.get("answers", {}), new_data.get("answers", {})
+    if old_answers.keys() != new_answers.keys():
+        return False
+    for key, entries in new_answers.items():
+        if len(entries) != len(old_answers[key]):
+            return False
+        for entry in entries:
+            found = _find(old_answers[key], entry["fingerprint"])
+            if found is None or found["oracle"] != entry["oracle"] or \
+                    not _equivalent(found["value"], entry["value"]):
+                return False
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     """Write (or with ``--check``, compare) ``rlcourse/checks/data/labNN.json``."""
     import argparse
@@ -169,8 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--check", action="store_true", help="only report stale files")
     args = parser.parse_args(argv)
     files = build(repo_root())
-    stale = [name for name, text in files.items()
-             if not (DATA / name).exists() or (DATA / name).read_text(encoding="utf-8") != text]
+    stale = [name for name, text in files.items() if not _same_data(DATA / name, text)]
     extra = [p.name for p in DATA.glob("lab*.json") if p.name not in files]
     if args.check:
         for name in stale + extra:

@@ -651,7 +651,10 @@ def collect_vector(envs: gym.vector.VectorEnv, policy: nn.Module, value_net: nn.
     """
     if not isinstance(envs, gym.vector.VectorEnv):
         raise TypeError(f"envs must be a gymnasium.vector.VectorEnv, got {type(envs).__name__}")
-    mode = envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    # The instance attribute, not envs.metadata: gymnasium 1.2 writes the mode into the
+    # sub-env class's metadata dict, which every vector env of that env class shares.
+    mode = getattr(envs, "autoreset_mode",
+                   envs.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
     if mode != AutoresetMode.NEXT_STEP:
         raise ValueError(f"envs must use AutoresetMode.NEXT_STEP (gymnasium's default), got "
                          f"{mode}")
