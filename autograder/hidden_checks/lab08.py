@@ -131,6 +131,23 @@ def _gae_sums(rewards, values, next_values, terminated, truncated, gamma, lam, *
     return out
 
 
+def _gae_flattened(rewards, values, next_values, terminated, truncated, gamma, lam, order):
+    """GAE run down the batch flattened into one sequence (``order="C"``: time-major, so the
+    sum flows from sub-env to sub-env within a row; ``"F"``: sub-env after sub-env, so it
+    flows from the first row of one column into the last row of the one before)."""
+    def flat(x):
+        return np.asarray(x).reshape(-1, order=order)
+
+    deltas = flat(rewards) + gamma * np.where(flat(terminated), 0.0, flat(next_values)) \
+        - flat(values)
+    flows = ~(flat(terminated) | flat(truncated))
+    out, running = np.zeros(deltas.size), 0.0
+    for j in reversed(range(deltas.size)):
+        running = deltas[j] + gamma * lam * flows[j] * running
+        out[j] = running
+    return out.reshape(np.shape(rewards), order=order)
+
+
 @oracle_def("lab08.gae")
 def gae_oracle(rewards, values, next_values, terminated, truncated, gamma, lam):
     """Lab 03's GAE per column, and what known mistakes give."""
@@ -153,6 +170,12 @@ def gae_oracle(rewards, values, next_values, terminated, truncated, gamma, lam):
         (_gae_sums(*args, weight=lam), "the recursion uses lam, not gamma * lam"),
         (_gae_sums(*args, shifted_values=True), "delta uses values[t + 1] for V(s_(t+1)); at an "
          "episode's end that is the next episode's first state. Use next_values[t]"),
+        (_gae_flattened(*args, order="C"), "the sum runs over the batch flattened time first, "
+         "so it flows from one sub-env's column into another's: run the recursion down each "
+         "column on its own (over t, for all sub-envs at once)"),
+        (_gae_flattened(*args, order="F"), "the sum runs over the batch flattened sub-env after "
+         "sub-env, so it flows from one column's first row into the previous column's last "
+         "row: each column ends at the batch's last row, where the sum restarts"),
     ]
     return want, _distinct(want, mistakes)
 

@@ -89,6 +89,18 @@ MUTANTS = [
              "    deltas = rewards + gamma * np.where(terminated | truncated, 0.0, next_values)"
              " - values\n"),),
            "treats a truncation as a termination", "check_advantages"),
+    Mutant("GAE carried across sub-env columns (one recursion over the flattened batch)",
+           "advantages",
+           (("    running = np.zeros(rewards.shape[1])\n"
+             "    for t in reversed(range(rewards.shape[0])):\n"
+             "        running = deltas[t] + gamma * lam * flows[t] * running\n"
+             "        advantages[t] = running\n",
+             "    d, f, flat, running = deltas.reshape(-1), flows.reshape(-1), [], 0.0\n"
+             "    for j in reversed(range(d.size)):\n"
+             "        running = d[j] + gamma * lam * f[j] * running\n"
+             "        flat.append(running)\n"
+             "    advantages = np.array(flat[::-1]).reshape(deltas.shape)\n"),),
+           "into another's", "check_advantages"),
     Mutant("GAE recursion without lambda", "advantages",
            (("running = deltas[t] + gamma * lam * flows[t] * running",
              "running = deltas[t] + gamma * flows[t] * running"),),
