@@ -17,6 +17,7 @@ import numpy as np
 from rlcourse.checks import call, register
 from rlcourse.checks.lab04 import (
     POLICY_SPECS,
+    TIME_LIMITED,
     _categorical_case,
     _gaussian_case,
     as_values,
@@ -434,9 +435,13 @@ def hidden_collect_vector(collect_vector, *, seed: int = 0) -> int:
 
 @register("lab04.ppo", hidden=True)
 def hidden_ppo(ppo, *, seed: int = 0) -> int:
+    # Three sub-envs whose time limit (step 200) falls inside the first batch, other settings.
+    run_ppo(ppo, TIME_LIMITED, 1, 1602 + seed, None, n_envs=3, n_steps=210, n_epochs=1,
+            minibatch_size=315, gamma=0.95, lam=0.85, clip=0.25, vf_coef=0.7, ent_coef=0.01,
+            normalize_reward=False)
     run_ppo(ppo, "InvertedPendulum-v5", 12_288, 1600 + seed, 30.0, n_envs=4, n_steps=128,
             n_epochs=3, minibatch_size=256, gamma=0.97, lam=0.92, normalize_reward=False)
-    return 1
+    return 2
 
 
 @register("lab04.trpo", hidden=True)

@@ -208,6 +208,14 @@ MUTANTS = [
            (("            returns = advantages + batch[\"values\"]\n",
              "            returns = advantages\n"),),
            "they are the advantages", "check_ppo"),
+    Mutant("PPO value targets from the current, updated V", "ppo",
+           (("                    minibatch = {key: item[idx] for key, item in data.items()}\n",
+             "                    minibatch = {key: item[idx] for key, item in data.items()}\n"
+             "                    with torch.no_grad():\n"
+             "                        minibatch[\"returns\"] = minibatch[\"advantages\"] + "
+             "value_net(\n"
+             "                            minibatch[\"obs\"]).squeeze(-1)\n"),),
+           "value targets that are not advantages + values", "check_ppo"),
     Mutant("PPO logp_old recomputed from the current policy each minibatch", "ppo",
            (("                    minibatch = {key: item[idx] for key, item in data.items()}\n",
              "                    minibatch = {key: item[idx] for key, item in data.items()}\n"
