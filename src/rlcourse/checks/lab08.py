@@ -26,6 +26,7 @@ import numpy as np
 
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, register
+from rlcourse.checks.lab04 import _arg, _np
 from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import as_array, diagnose, first_mismatch, fmt, is_torch, take_named
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
@@ -695,12 +696,6 @@ def _net_state(net) -> np.ndarray:
         np.zeros(0)
 
 
-def _np(x, dtype=np.float64) -> np.ndarray:
-    if is_torch(x):
-        x = x.detach().numpy()
-    return np.asarray(x, dtype=dtype)
-
-
 def _value_outputs(net, obs: np.ndarray) -> np.ndarray:
     torch = _torch()
     return _np(net.forward(torch.as_tensor(obs, dtype=torch.float32))).reshape(-1)
@@ -728,8 +723,6 @@ def _rows(batch: dict, key: str, T: int, n: int) -> np.ndarray:
 def check_a2c_gae(gae: dict, batch: dict, where: str, s: dict) -> None:
     """What one iteration's ``gae_vector`` call got: the batch's arrays as collected (the
     rewards scaled by one positive number with ``normalize_reward``), gamma and lambda."""
-    from rlcourse.checks.lab04 import _arg
-
     gae_where = f"{where}: gae_vector(...)"
     raw = _np(batch["rewards"])
     got = _np(_arg(gae, "rewards", 0))
@@ -782,8 +775,6 @@ def check_a2c_rows(loss: dict, batch: dict, advantages: np.ndarray, where: str,
     """What one iteration's ``a2c_loss`` call got: every step of the batch once, with its
     action, its GAE advantage as computed and the target ``A + V``, and the loop's weights."""
     import math
-
-    from rlcourse.checks.lab04 import _arg
 
     loss_where = f"{where}: a2c_loss(...)"
     for key, position in (("value_coef", 3), ("entropy_coef", 4)):
@@ -857,8 +848,6 @@ def check_a2c_step(loss: dict, next_collect: dict, batch: dict, advantages: np.n
     """The networks the next collection used against the ones the loss got: both moved; on
     the first step by Adam's first step, about ``lr`` per parameter; the value loss on the
     batch went down."""
-    from rlcourse.checks.lab04 import _arg
-
     for name, position in (("policy", 0), ("value_net", 1)):
         before, after = _arg(loss, name, position), _arg(next_collect, name, 1 + (name ==
                                                                                 "value_net"))
@@ -900,7 +889,7 @@ def check_a2c_step(loss: dict, next_collect: dict, batch: dict, advantages: np.n
 
 def check_a2c_iterations(answer: dict, describe: str, s: dict, n_check: int) -> None:
     """The first ``n_check`` iterations, replayed from what the loop passed its parts."""
-    from rlcourse.checks.lab04 import _arg, reraise
+    from rlcourse.checks.lab04 import reraise
 
     calls = answer["calls"]
     collects = [i for i, r in enumerate(calls) if r["name"] == "collect_same_step"]

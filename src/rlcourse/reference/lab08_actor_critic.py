@@ -16,7 +16,12 @@ from gymnasium.vector import AutoresetMode
 from torch import nn
 from tqdm.auto import tqdm
 
-from rlcourse.reference.lab04_trust_regions import TrainResult, make_policy, make_value
+from rlcourse.reference.lab04_trust_regions import (
+    TrainResult,
+    explained_variance,
+    make_policy,
+    make_value,
+)
 
 
 def make_same_step_env(env_id: str, n_envs: int, **make_kwargs) -> gym.vector.SyncVectorEnv:
@@ -480,10 +485,7 @@ def a2c(env_id: str, total_steps: int, n_envs: int = 8, n_steps: int = 5, gamma:
             steps += batch["n_valid"]
             done = batch["episode_returns"]
             mean_return = float(np.mean(done)) if len(done) else float("nan")
-            targets = returns.reshape(-1)
-            var = np.var(targets)
-            explained = float("nan") if var == 0 else \
-                float(1 - np.var(targets - batch["values"].reshape(-1)) / var)
+            explained = explained_variance(batch["values"].reshape(-1), returns.reshape(-1))
             for key, item in (("steps", steps), ("time", time.perf_counter() - start),
                               ("mean_return", mean_return), ("n_episodes", len(done)),
                               ("episode_returns", np.asarray(done).tolist()),
