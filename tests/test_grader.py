@@ -286,13 +286,20 @@ HOSTILE_REPLIES = {
 }
 
 
+# The batch's term: due 2027-01-18 17:00 UTC, 10% per started day; files saved 5 hours before.
+COURSE = '[due]\nlab01 = 2027-01-18T17:00:00Z\n[late]\npolicy = "per_day"\nrate = 0.1\n'
+ON_TIME = 1800273600  # 2027-01-18 12:00 UTC
+LATE = "jupyterlab-saved"
+
+
 @pytest.fixture(scope="module")
 def batch(tmp_path_factory):
     """The whole batch, graded once per test run even if two xdist workers need it."""
     data = shared_once(tmp_path_factory, "grader-batch", grade_the_batch)
     return {"cases": {name: (None, expect) for name, expect in data["expect"].items()},
             "results": data["results"], "out": Path(data["out"]), "logs": data["logs"],
-            "connections": data["connections"], "folder": Path(data["folder"])}
+            "connections": data["connections"], "folder": Path(data["folder"]),
+            "course": Path(data["course"])}
 
 
 def grade_the_batch(root: Path) -> dict:
@@ -328,6 +335,12 @@ def grade_the_batch(root: Path) -> dict:
     cases["symlink-to-solution"] = (None, {"score": 0.0, "error": "symbolic link"})
     out = root / "grading"
     out.mkdir()
+    # A term: every file was saved on time but one, a correct submission 27 hours late.
+    course = root / "course.toml"
+    course.write_text(COURSE)
+    for path in folder.iterdir():
+        late = path.stem == LATE
+        os.utime(path, (ON_TIME + 27 * 3600 * late,) * 2, follow_symlinks=False)
     limits = Limits(cell_seconds=30, memory_bytes=3 * 1024**3, processes=64)
     # The grader's secrets: one in its environment, and its hidden checks outside the
     # checkout. The workers inherit both.
@@ -337,7 +350,8 @@ def grade_the_batch(root: Path) -> dict:
     os.environ.update(GRADER_SECRET=SECRET, RLCOURSE_HIDDEN_CHECKS=str(ELSEWHERE))
     logs: list[str] = []
     try:
-        results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=logs.append)
+        results = grade_batch(LAB, folder, out, workers=2, limits=limits, log=logs.append,
+                              course=course)
     finally:
         for k, v in saved.items():
             if v is None:
@@ -350,7 +364,7 @@ def grade_the_batch(root: Path) -> dict:
     return {"expect": {name: expect for name, (_, expect) in cases.items()},
             "results": {r["student"]: r for r in results}, "out": str(out),
             "connections": [str(c[1]) for c in connections], "folder": str(folder),
-            "logs": logs}
+            "logs": logs, "course": str(course)}
 
 
 def test_the_sandbox_is_bubblewrap():
@@ -400,7 +414,7 @@ def test_a_question_that_kills_the_kernel_says_why(batch):
 
 
 def test_exports_hold_every_submission(batch):
-    from rlcourse.grading.exports import safe_name, spreadsheet_safe
+    from rlcourse.grading.exports import final_score, safe_name, spreadsheet_safe
 
     out = batch["out"]
     with open(out / "grades.csv") as f:
@@ -418,7 +432,7 @@ def test_exports_hold_every_submission(batch):
     assert named
     for name in batch["cases"]:
         gradescope = json.loads((out / "gradescope" / safe_name(name) / "results.json").read_text())
-        assert gradescope["score"] == batch["results"][name]["score"]
+        assert gradescope["score"] == final_score(batch["results"][name])
         assert all({"name", "score", "max_score", "output", "visibility"} <= set(t)
                    for t in gradescope["tests"])
         assert (out / "feedback" / f"{safe_name(name)}.html").exists()
@@ -510,12 +524,39 @@ def test_nbgrader_export_reads_the_gradebook(batch):
     with open(target) as f:
         rows = {r["student_id"]: float(r["score"]) for r in csv.DictReader(f)}
     for name, r in batch["results"].items():
-        assert rows[name] == r["score"], name
+        assert rows[name] == r["late"]["score"], name
+    # The late submission lost 20% (two started days) in nbgrader's export too.
+    assert rows[LATE] == pytest.approx(0.8 * FULL)
+
+
+def test_late_work_and_flags_reach_the_exports_once_per_student(batch):
+    late = batch["results"][LATE]["late"]
+    assert late["seconds_late"] == 22 * 3600 and late["penalty"] == pytest.approx(0.2 * FULL)
+    assert all(r["late"]["note"] == "on time" for n, r in batch["results"].items()
+               if n != LATE and r["submitted"])
+    with open(batch["out"] / "grades.csv") as f:
+        rows = list(csv.DictReader(f))
+    totals = [r for r in rows if r["test"] == "total"]
+    assert len(totals) == len(batch["cases"])
+    assert all(not r["flags"] for r in rows if r["test"] != "total")
+    flagged = {r["student"] for r in totals if r["flags"]}
+    assert flagged == {n for n, r in batch["results"].items() if r["flags"]} and flagged
+    row = next(r for r in totals if r["student"] == LATE)
+    assert float(row["points"]) == pytest.approx(0.8 * FULL) and "22 h late" in row["message"]
+    # The log ends with what a human must look at: every flagged or failed submission.
+    logs = batch["logs"]
+    start = next(i for i, line in enumerate(logs) if "to look at" in line)
+    listed = "\n".join(logs[start:])
+    for name, r in batch["results"].items():
+        if r["flags"] or r["error"]:
+            assert f" {name}: " in listed, name
+    assert any("1 late, 1 penalized" in line for line in logs), logs
 
 
 def test_a_rerun_grades_nothing_again_and_loses_nothing(batch):
     logs = []
-    results = grade_batch(LAB, batch["folder"], batch["out"], workers=2, log=logs.append)
+    results = grade_batch(LAB, batch["folder"], batch["out"], workers=2, log=logs.append,
+                          course=batch["course"])
     assert f"{len(batch['cases'])} already graded, 0 to grade" in logs[0]
     assert {r["student"]: r["score"] for r in results} == \
         {n: r["score"] for n, r in batch["results"].items()}
@@ -527,7 +568,8 @@ def test_an_interrupted_batch_resumes(tmp_path, batch):
     (out / "results" / "reference.json").unlink()  # as if killed before it finished
     (out / "results" / "blank-lab.json").write_text('{"torn')  # killed while writing
     logs = []
-    results = grade_batch(LAB, batch["folder"], out, workers=2, log=logs.append)
+    results = grade_batch(LAB, batch["folder"], out, workers=2, log=logs.append,
+                          course=batch["course"])
     assert "2 to grade" in logs[0]
     scores = {r["student"]: r["score"] for r in results}
     assert scores["reference"] == FULL and scores["blank-lab"] == 0.0

@@ -4,13 +4,17 @@ Usage::
 
     rlcourse-grade one SUB.ipynb --lab lab01 --out result.json
     rlcourse-grade batch lab01 SUBMISSIONS --out grading/ [--workers N] [--gradebook URL]
+                         [--course course.toml]
+    rlcourse-grade report REPORT grading/lab01 grading/lab02 ...
 
 ``SUBMISSIONS`` is nbgrader's ``submitted/`` folder (``<student>/<lab>/<lab>.ipynb``), a flat
 folder of ``<student>.ipynb`` files, or one notebook. A batch writes, under ``--out``:
 ``results/<student>.json`` (one per submission, written as each finishes, so an interrupted
 batch resumes where it stopped), ``grades.csv``, ``gradescope/<student>/results.json``,
 ``feedback/<student>.html``, and the gradebook (``gradebook.db`` unless ``--gradebook`` gives
-another SQLAlchemy URL, for example a PostgreSQL one).
+another SQLAlchemy URL, for example a PostgreSQL one). Due dates and the late policy come from
+the course config (:mod:`rlcourse.grading.term`); the batch ends with a list of what a human
+should look at: flagged submissions, grading errors and cells stopped by a limit.
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import sys
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-from rlcourse.grading import exports
+from rlcourse.grading import exports, term
 from rlcourse.grading.engine import REPO, find_lab, grade_notebook
 from rlcourse.grading.sandbox import Limits
 
@@ -112,10 +116,21 @@ def _gradebook_paths(gradebook: str | None) -> list[str]:
     return []
 
 
+def default_course() -> Path | None:
+    """The checkout's course config, ``autograder/course.toml``, if it exists."""
+    path = REPO / "autograder" / "course.toml"
+    return path if path.is_file() else None
+
+
 def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None = None,
                 gradebook: str | None = None, limits: Limits | None = None,
-                sandbox: str = "auto", fast: bool = True, log=print) -> list[dict]:
-    """Grade every submission (skipping those already graded unchanged) and write every export."""
+                sandbox: str = "auto", fast: bool = True, log=print,
+                course: Path | str | None = None) -> list[dict]:
+    """Grade every submission (skipping those already graded unchanged) and write every export.
+
+    ``course`` is the course config with due dates and the late policy (default:
+    :func:`default_course`); see :mod:`rlcourse.grading.term`.
+    """
     import hashlib
 
     from rlcourse.grading.engine import (
@@ -125,6 +140,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     )
 
     lab = find_lab(lab)
+    config = term.load_course(course if course is not None else default_course())
     out = Path(out).resolve()
     limits = limits or Limits()
     # One more worker than cores: each submission alternates between its kernel and the
@@ -173,6 +189,27 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
                 flagged = f"  FLAGGED for review: {len(r['flags'])} flags" if r["flags"] else ""
                 log(f"  {r['student']}: {status} ({r['seconds']:.1f} s){flagged}")
     ordered = [results[s] for s, _ in found]
+    paths = dict(found)
+    for r in ordered:  # the time and the penalty are read afresh: a config can change
+        try:
+            submitted, source = term.submission_time(paths[r["student"]])
+        except OSError:  # the file went away since it was graded
+            submitted, source = None, None
+        r["submitted"] = submitted.isoformat() if submitted else None
+        r["submitted_from"] = source
+        r["late"] = term.lateness(r, config)
+        exports._atomic_write(out / "results" / f"{exports.safe_name(r['student'])}.json",
+                              json.dumps(r, indent=1))
+    late = [r for r in ordered if r["late"]["penalty"] > 0]
+    if config.due.get(lab[:5]):
+        log(f"due {config.due[lab[:5]].isoformat()} ({config.describe()}): "
+            f"{sum(r['late']['seconds_late'] > 0 for r in ordered)} late, "
+            f"{len(late)} penalized")
+    needs = term.attention(ordered)
+    if needs:
+        log(f"{len(needs)} to look at (flags are in the gradebook as needs_manual_grade):")
+        for line in needs:
+            log("  " + line)
     isolation = {r["isolation"] for r in ordered if r.get("isolation")}
     if any(i != "bubblewrap" for i in isolation):
         log("WARNING: kernels ran WITHOUT a sandbox (bubblewrap unavailable): rlimits only. "
@@ -181,34 +218,86 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     exports.write_gradescope(ordered, out / "gradescope")
     exports.write_feedback(ordered, out / "feedback")
     exports.write_gradebook(ordered, gradebook or f"sqlite:///{out / 'gradebook.db'}",
-                            REPO / "solutions" / lab / f"{lab}.ipynb")
+                            REPO / "solutions" / lab / f"{lab}.ipynb",
+                            due=config.due_for(lab, ""), extensions=config.extensions.get(
+                                lab[:5], {}))
     return ordered
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command line's parser: ``one``, ``batch`` and ``report``, every argument explained."""
+    parser = argparse.ArgumentParser(
+        prog="rlcourse-grade", description=__doc__.split("\n")[0],
+        epilog="Run `rlcourse-grade COMMAND --help` for each command's arguments.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    one = sub.add_parser("one", help="grade one notebook into one result JSON",
+                         description="Grade one notebook in its sandbox and write its result "
+                                     "JSON (the unit of work of a batch, and Gradescope's).")
+    one.add_argument("notebook", type=Path, help="the submitted .ipynb file")
+    one.add_argument("--lab", required=True,
+                     help="which lab it answers: lab01 or lab01_mdps")
+    one.add_argument("--out", type=Path, required=True,
+                     help="where the result JSON goes (its folder is hidden from the kernel)")
+    one.add_argument("--student", default=None,
+                     help="the name the result goes under (default: the file's name)")
+    one.add_argument("--gradescope", type=Path, default=None,
+                     help="also write Gradescope's results.json here")
+    batch = sub.add_parser(
+        "batch", help="grade a class in parallel and write every export",
+        description="Grade every submission of one lab and write results/, grades.csv, "
+                    "gradescope/, feedback/ and the gradebook under --out. Run it again to "
+                    "grade only what changed.")
+    batch.add_argument("lab", help="which lab: lab01 or lab01_mdps")
+    batch.add_argument("submissions", type=Path,
+                       help="nbgrader's submitted/ folder (<student>/<lab>/<lab>.ipynb), a flat "
+                            "folder of <student>.ipynb files, or one notebook")
+    batch.add_argument("--out", type=Path, required=True,
+                       help="the output folder (kept between runs: finished work is reused)")
+    batch.add_argument("--workers", type=int, default=None,
+                       help="parallel submissions (default: cores + 1)")
+    batch.add_argument("--gradebook", default=None,
+                       help="SQLAlchemy URL of nbgrader's gradebook (default: "
+                            "sqlite:///OUT/gradebook.db; postgresql://... for a large course)")
+    batch.add_argument("--course", type=Path, default=None,
+                       help="the course config with due dates and the late policy (default: "
+                            "autograder/course.toml)")
+    for p in (one, batch):
+        p.add_argument("--cell-timeout", type=float, default=Limits.cell_seconds,
+                       help="seconds one cell may run before it is stopped (default: "
+                            "%(default)g)")
+        p.add_argument("--memory-mb", type=int, default=Limits.memory_bytes // 2**20,
+                       help="the kernel's memory limit in MiB (default: %(default)d)")
+        p.add_argument("--no-sandbox", action="store_true",
+                       help="rlimits only, no bubblewrap (for machines without it; says so "
+                            "in every result)")
+        p.add_argument("--full", action="store_true",
+                       help="run heavy cells at full budget instead of fast mode")
+    report = sub.add_parser(
+        "report", help="the class report: one HTML page per lab and an LMS CSV",
+        description="Read the output folders of graded batches and write, under OUT, "
+                    "index.html, one <lab>.html per lab (scores, pass rates, the class's most "
+                    "common mistakes, flags, failures, time) and totals.csv (one row per "
+                    "student, a total per lab). The pages have no outside links: they work "
+                    "offline.")
+    report.add_argument("out", type=Path, help="where the report goes")
+    report.add_argument("graded", type=Path, nargs="+",
+                        help="the --out folders of rlcourse-grade batch, one per lab")
+    return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """The ``rlcourse-grade`` command line."""
-    parser = argparse.ArgumentParser(prog="rlcourse-grade", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="command", required=True)
-    one = sub.add_parser("one", help="grade one notebook into one result JSON")
-    one.add_argument("notebook", type=Path)
-    one.add_argument("--lab", required=True)
-    one.add_argument("--out", type=Path, required=True)
-    one.add_argument("--student", default=None)
-    one.add_argument("--gradescope", type=Path, default=None,
-                     help="also write Gradescope's results.json here")
-    batch = sub.add_parser("batch", help="grade a class in parallel and write every export")
-    batch.add_argument("lab")
-    batch.add_argument("submissions", type=Path)
-    batch.add_argument("--out", type=Path, required=True)
-    batch.add_argument("--workers", type=int, default=None,
-                       help="parallel submissions (default: cores + 1)")
-    batch.add_argument("--gradebook", default=None, help="SQLAlchemy URL of nbgrader's gradebook")
-    for p in (one, batch):
-        p.add_argument("--cell-timeout", type=float, default=Limits.cell_seconds)
-        p.add_argument("--memory-mb", type=int, default=Limits.memory_bytes // 2**20)
-        p.add_argument("--no-sandbox", action="store_true", help="rlimits only, no bubblewrap")
-        p.add_argument("--full", action="store_true", help="run heavy cells at full budget")
-    args = parser.parse_args(argv)
+    args = build_parser().parse_args(argv)
+    if args.command == "report":
+        from rlcourse.grading import report
+
+        try:
+            pages = report.write_report(args.graded, args.out)
+        except (ValueError, FileNotFoundError) as exc:
+            print(f"rlcourse-grade report: {exc}", file=sys.stderr)
+            return 2
+        print(f"report: {len(pages)} pages and totals.csv in {args.out}")
+        return 0
     limits = Limits(cell_seconds=args.cell_timeout, memory_bytes=args.memory_mb * 2**20)
     sandbox = "none" if args.no_sandbox else "auto"
     try:
@@ -233,9 +322,10 @@ def main(argv: list[str] | None = None) -> int:
                 print("WARNING: graded WITHOUT a sandbox (rlimits only)", file=sys.stderr)
             return 0
         grade_batch(args.lab, args.submissions, args.out, workers=args.workers,
-                    gradebook=args.gradebook, limits=limits, sandbox=sandbox, fast=not args.full)
+                    gradebook=args.gradebook, limits=limits, sandbox=sandbox, fast=not args.full,
+                    course=args.course)
         return 0
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError) as exc:  # CourseConfigError included
         print(f"rlcourse-grade: {exc}", file=sys.stderr)
         return 2
 

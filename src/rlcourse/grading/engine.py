@@ -16,6 +16,7 @@ change a score, and they are most of a notebook's time in some labs.
 from __future__ import annotations
 
 import ast
+import datetime
 import hashlib
 import json
 import os
@@ -66,6 +67,26 @@ def _source(cell: dict) -> str:
 def _nbgrader(cell: dict) -> dict:
     meta = cell.get("metadata", {}).get("nbgrader", {})
     return meta if isinstance(meta, dict) else {}
+
+
+def exercise_titles(notebook: dict) -> dict[str, str]:
+    """Each graded cell's exercise title, from the markdown headings above it: the section
+    (``## (a) ...``), with the sub-heading under it when there is one."""
+    stack: dict[int, str] = {}
+    titles = {}
+    for cell in notebook.get("cells", []):
+        if cell.get("cell_type") == "markdown":
+            for line in _source(cell).splitlines():
+                match = re.match(r"(#{1,6})\s+(.*\S)", line)
+                if match:
+                    level = len(match.group(1))
+                    stack = {k: v for k, v in stack.items() if k < level}
+                    stack[level] = match.group(2).replace("`", "")
+        meta = _nbgrader(cell)
+        if meta.get("grade") and meta.get("grade_id"):
+            parts = [stack[k] for k in sorted(stack) if k >= 2]
+            titles[meta["grade_id"]] = ": ".join(parts[:2]) if parts else meta["grade_id"]
+    return titles
 
 
 def find_lab(lab: str, root: Path = REPO) -> str:
@@ -446,11 +467,15 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
     max_score = sum(float(_nbgrader(c).get("points", 0)) for c in graded_cells)
     result = {"student": student, "lab": lab, "score": 0.0, "max_score": max_score,
               "tests": [], "problems": [], "flags": [], "isolation": None, "error": None,
-              "submission": str(path), "sha256": None, "seconds": 0.0}
+              "submission": str(path), "sha256": None, "seconds": 0.0,
+              "graded": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
+
+    titles = exercise_titles(source_nb)
 
     def zero_tests(reason: str) -> list[dict]:
-        return [asdict(TestResult(_nbgrader(c)["grade_id"], 0.0,
-                                  float(_nbgrader(c).get("points", 0)), "failed", [reason]))
+        return [{**asdict(TestResult(_nbgrader(c)["grade_id"], 0.0,
+                                     float(_nbgrader(c).get("points", 0)), "failed", [reason])),
+                 "title": titles.get(_nbgrader(c)["grade_id"], _nbgrader(c)["grade_id"])}
                 for c in graded_cells]
 
     path = Path(path)
@@ -560,6 +585,8 @@ def grade_notebook(path: Path, lab: str, student: str, *, root: Path = REPO,
         if t["grade_id"] not in done:
             result["tests"].append(t)
     result["problems"] = [_cap(p) for p in problems]
+    for t in result["tests"]:
+        t["title"] = titles.get(t["grade_id"], t["grade_id"])
     result["score"] = sum(t["points"] for t in result["tests"])
     result["seconds"] = round(time.monotonic() - started, 2)
     result["grader_peak_mb"] = _peak_mb()

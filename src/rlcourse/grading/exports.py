@@ -12,7 +12,7 @@ import json
 import re
 from pathlib import Path
 
-__all__ = ["write_csv", "write_feedback", "write_gradebook", "write_gradescope"]
+__all__ = ["final_score", "write_csv", "write_feedback", "write_gradebook", "write_gradescope"]
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -38,30 +38,54 @@ def spreadsheet_safe(value):
     return value
 
 
+CSV_FIELDS = ["student", "lab", "test", "title", "points", "max_points", "status", "message",
+              "mistakes", "error", "flags", "submitted", "due", "late_penalty"]
+
+
+def _late(result: dict) -> dict:
+    """The result's lateness (see :func:`rlcourse.grading.term.lateness`), or on time with no
+    due date when it was graded outside a batch."""
+    return result.get("late") or {"submitted": result.get("submitted"), "due": None,
+                                  "seconds_late": 0.0, "raw_score": result["score"],
+                                  "penalty": 0.0, "score": result["score"], "note": ""}
+
+
+def final_score(result: dict) -> float:
+    """The score after any late penalty."""
+    return _late(result)["score"]
+
+
 def write_csv(results: list[dict], path: Path, strays: list[str] | None = None) -> None:
-    """One row per student and graded cell: points, max points, status, message, and the ids
-    of the mistakes the checks recognized; then one warning row per stray file that was found
-    and not graded. Text that a spreadsheet would
-    read as a formula is neutralized (see :func:`spreadsheet_safe`)."""
+    """For each student, one ``total`` row (the score after any late penalty, the error, the
+    flags, the submission time, the due date and the penalty: said once per student), then one
+    row per graded cell (points, max points, status, message, and the ids of the mistakes the
+    checks recognized); then one warning row per stray file that was found and not graded.
+    Text that a spreadsheet would read as a formula is neutralized (see
+    :func:`spreadsheet_safe`)."""
     rows = []
     for r in sorted(results, key=lambda r: r["student"]):
+        late = _late(r)
+        status = ("error" if r["error"] else "flagged for review" if r["flags"] else "graded")
+        rows.append({"student": r["student"], "lab": r["lab"], "test": "total", "title": "",
+                     "points": late["score"], "max_points": r["max_score"], "status": status,
+                     "message": late["note"], "mistakes": "", "error": r["error"] or "",
+                     "flags": " | ".join(r["flags"]), "submitted": late["submitted"] or "",
+                     "due": late["due"] or "", "late_penalty": late["penalty"]})
         for t in r["tests"]:
             rows.append({"student": r["student"], "lab": r["lab"], "test": t["grade_id"],
-                         "points": t["points"], "max_points": t["max_points"],
-                         "status": t["status"], "message": " | ".join(t["messages"]),
-                         "error": r["error"] or "", "flags": " | ".join(r["flags"]),
-                         "mistakes": " | ".join(t.get("mistakes", []))})
+                         "title": t.get("title", ""), "points": t["points"],
+                         "max_points": t["max_points"], "status": t["status"],
+                         "message": " | ".join(t["messages"]),
+                         "mistakes": " | ".join(t.get("mistakes", [])), "error": "",
+                         "flags": "", "submitted": "", "due": "", "late_penalty": ""})
     lab = results[0]["lab"] if results else ""
     for stray in strays or []:
-        rows.append({"student": "", "lab": lab, "test": "", "points": "", "max_points": "",
-                     "status": "not graded", "message": "", "error": "WARNING: " + stray,
-                     "flags": "", "mistakes": ""})
+        rows.append({**dict.fromkeys(CSV_FIELDS, ""), "lab": lab, "status": "not graded",
+                     "error": "WARNING: " + stray})
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="", encoding="utf-8") as f:
-        writer = csv.DictWriter(f, fieldnames=["student", "lab", "test", "points", "max_points",
-                                               "status", "message", "error", "flags",
-                                               "mistakes"])
+        writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
         writer.writerows({k: spreadsheet_safe(v) for k, v in row.items()} for row in rows)
     tmp.replace(path)
@@ -69,12 +93,21 @@ def write_csv(results: list[dict], path: Path, strays: list[str] | None = None) 
 
 def gradescope_json(result: dict) -> dict:
     """Gradescope's autograder format for one submission."""
-    tests = [{"name": t["grade_id"], "score": t["points"], "max_score": t["max_points"],
-              "output": "\n".join(t["messages"]), "visibility": "visible",
+    tests = [{"name": t.get("title") or t["grade_id"], "score": t["points"],
+              "max_score": t["max_points"], "output": "\n".join(t["messages"]),
+              "visibility": "visible",
               "status": "passed" if t["status"] == "passed" else "failed"}
              for t in result["tests"]]
-    notes = [*(["Error: " + result["error"]] if result["error"] else []), *result["problems"]]
-    return {"score": result["score"], "tests": tests, "output": "\n".join(notes),
+    late = _late(result)
+    if late["penalty"]:
+        # Gradescope adds up the tests' scores when no total is given; with one, the total
+        # wins, and the penalty shows as a test of its own.
+        tests.append({"name": "Late penalty", "score": -late["penalty"], "max_score": 0,
+                      "output": late["note"], "visibility": "visible", "status": "failed"})
+    notes = [*(["Error: " + result["error"]] if result["error"] else []),
+             *([f"Submitted {late['submitted']}, due {late['due']}: {late['note']}"]
+               if late["due"] else []), *result["problems"]]
+    return {"score": late["score"], "tests": tests, "output": "\n".join(notes),
             "execution_time": result.get("seconds", 0)}
 
 
@@ -95,10 +128,23 @@ def feedback_html(result: dict) -> str:
     for t in result["tests"]:
         ok = t["status"] == "passed"
         messages = "".join(f"<li>{e(m)}</li>" for m in t["messages"])
+        title = t.get("title") or t["grade_id"]
         rows.append(
-            f'<section class="test {"passed" if ok else "failed"}"><h2>{e(t["grade_id"])} '
+            f'<section class="test {"passed" if ok else "failed"}"><h2>{e(title)} '
             f'<span class="points">{t["points"]:g} / {t["max_points"]:g}</span></h2>'
+            f'<p class="cell">graded cell <code>{e(t["grade_id"])}</code></p>'
             f"<ul>{messages}</ul></section>")
+    late = _late(result)
+    when = []
+    if late["submitted"]:
+        when.append(f"Submitted {e(_readable(late['submitted']))}")
+    if late["due"]:
+        when.append(f"due {e(_readable(late['due']))}: {e(late['note'])}")
+    if result.get("graded"):
+        when.append(f"graded {e(_readable(result['graded']))}")
+    total = (f"{late['score']:g} / {result['max_score']:g}" if not late["penalty"] else
+             f"{late['score']:g} / {result['max_score']:g} "
+             f"<small>({late['raw_score']:g} less {late['penalty']:g} for lateness)</small>")
     notes = ""
     if result["error"] or result["problems"]:
         items = "".join(f"<li>{e(p)}</li>" for p in
@@ -116,13 +162,21 @@ body {{ font-family: system-ui, sans-serif; max-width: 52rem; margin: 2rem auto;
 .points {{ float: right; font-weight: normal; }}
 .problems {{ background: #fff8e1; padding: 0.5rem 1rem; }}
 li {{ white-space: pre-wrap; }}
+.cell, .dates {{ color: #555; font-size: 0.9rem; margin: 0; }}
 </style></head>
-<body><h1>{e(result["lab"])}: {result["score"]:g} / {result["max_score"]:g}</h1>
+<body><h1>{e(result["lab"])}: {total}</h1>
 <p>Student: {e(result["student"])}</p>
+<p class="dates">{"; ".join(when)}.</p>
 {notes}
 {"".join(rows)}
 </body></html>
 """
+
+
+def _readable(iso: str) -> str:
+    import datetime as dt
+
+    return dt.datetime.fromisoformat(iso).strftime("%Y-%m-%d %H:%M UTC")
 
 
 def write_feedback(results: list[dict], folder: Path) -> None:
@@ -131,13 +185,18 @@ def write_feedback(results: list[dict], folder: Path) -> None:
         _atomic_write(folder / f"{safe_name(r['student'])}.html", feedback_html(r))
 
 
-def write_gradebook(results: list[dict], db_url: str, source_notebook: Path) -> None:
+def write_gradebook(results: list[dict], db_url: str, source_notebook: Path, *,
+                    due=None, extensions: dict[str, float] | None = None) -> None:
     """Record every grade in nbgrader's gradebook, as ``nbgrader autograde`` would.
 
     The assignment, notebook and grade cells are created from the source notebook's nbgrader
     metadata; each student's grades become automatic scores, so ``nbgrader export`` and
-    formgrader show them.
+    formgrader show them. ``due`` (an aware datetime) becomes the assignment's due date,
+    ``extensions`` (hours per student) the submissions' extensions, each result's
+    ``submitted`` time the submission's timestamp and its late penalty the notebook's, so
+    ``nbgrader export`` reports the same late penalty and score as the CSV.
     """
+    import datetime as dt
     import os
     import sys
 
@@ -153,8 +212,15 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path) -> 
     import warnings
 
     warnings.filterwarnings("ignore", message=".*not in session.*")  # nbgrader's own autoflush
+    def naive_utc(value):  # nbgrader keeps naive UTC datetimes
+        if value is None:
+            return None
+        if isinstance(value, str):
+            value = dt.datetime.fromisoformat(value)
+        return value.astimezone(dt.UTC).replace(tzinfo=None)
+
     with Gradebook(db_url) as gb:
-        gb.update_or_create_assignment(lab)
+        gb.update_or_create_assignment(lab, duedate=naive_utc(due))
         gb.update_or_create_notebook(lab, lab)
         for cell in cells:
             meta = cell["metadata"]["nbgrader"]
@@ -164,13 +230,17 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path) -> 
         for r in results:
             gb.update_or_create_student(r["student"])
             try:
-                gb.find_submission(lab, r["student"])
+                submission = gb.find_submission(lab, r["student"])
             except MissingEntry:
-                gb.add_submission(lab, r["student"])
+                submission = gb.add_submission(lab, r["student"])
+            submission.timestamp = naive_utc(r.get("submitted"))
+            hours = (extensions or {}).get(r["student"])
+            submission.extension = dt.timedelta(hours=hours) if hours else None
             for t in r["tests"]:
                 grade = gb.find_grade(t["grade_id"], lab, lab, r["student"])
                 grade.auto_score = float(t["points"])
                 grade.needs_manual_grade = bool(r["flags"]) or bool(r["error"])
             notebook = gb.find_submission_notebook(lab, lab, r["student"])
             notebook.flagged = bool(r["flags"])
+            notebook.late_submission_penalty = _late(r)["penalty"] or None
         gb.db.commit()
