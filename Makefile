@@ -1,13 +1,5 @@
 # The course kit. Every target sets up what is missing first: run `make lab` or `make test`
-# on a fresh machine and nothing else is needed.
-#
-#   make lab [ARGS=...]   JupyterLab on labs/, headless; prints the URL
-#   make test [PYTEST_ARGS=...]  the whole test suite
-#   make release          regenerate labs/ from solutions/ with nbgrader
-#   make export           regenerate src/rlcourse/reference/ from the solution notebooks
-#   make lectures         run every lecture notebook in full mode into build/lectures/
-#   make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]  grade a whole class
-#   make gradescope LAB=lab01   build/gradescope/<lab>.zip, an uploadable Gradescope autograder
+# on a fresh machine and nothing else is needed. `make help` lists the targets.
 
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -20,12 +12,17 @@ export MUJOCO_GL ?= egl
 # Slow pip and the CPU torch wheel: never let pip fetch a CUDA build.
 PIP := $(BIN)/python -m pip --disable-pip-version-check
 
-.PHONY: lab test testdeps release export lectures grade gradescope setup sysdeps clean help
+.PHONY: lab instructor test check-fast testdeps release export lectures grade report \
+	gradescope student-kit setup sysdeps clean help
 
-help:
-	@sed -n '1,12p' Makefile | sed 's/^# \{0,1\}//'
+# Each target's line that starts with `## ` is its help.
+help: ## this list of targets
+	@echo "make TARGET [VARIABLE=value ...]"; echo
+	@grep -E '^[a-z-]+:.*## ' $(MAKEFILE_LIST) | \
+	  sed -E 's/^([a-z-]+):.*## (.*)/\1\t\2/' | \
+	  while IFS=$$'\t' read -r target text; do printf '  %-13s %s\n' "$$target" "$$text"; done
 
-setup: $(STAMP)
+setup: $(STAMP) ## install the course into .venv (every target does it first)
 
 # The venv is rebuilt when the pins or the package metadata change.
 $(STAMP): requirements.txt pyproject.toml
@@ -42,7 +39,7 @@ $(STAMP): requirements.txt pyproject.toml
 # Headless MuJoCo rendering needs EGL (Mesa); the grader's sandbox needs bubblewrap. Both are
 # installed from Debian where apt and root exist; elsewhere, say what is missing and go on
 # (only videos need EGL; without bubblewrap the grader falls back to rlimits and says so).
-sysdeps:
+sysdeps: ## bubblewrap and EGL from Debian, where apt and root exist
 	@if ! command -v bwrap >/dev/null; then \
 	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing bubblewrap for the grader's sandbox (apt-get)"; \
@@ -61,13 +58,25 @@ sysdeps:
 	  fi; \
 	fi
 
-# Containers and CI often run as root; JupyterLab refuses that without --allow-root.
-lab: $(STAMP)
-	$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=labs \
-	  $(if $(filter 0,$(shell id -u)),--allow-root) $(ARGS)
+# Students work in WORK (git-ignored): the released labs are copied there on the first run,
+# a lab released later is added on the next one, and nothing already there is overwritten.
+# The student's JupyterLab has nbgrader's instructor menus and server extensions turned off
+# (jupyter/student/). Containers and CI often run as root; JupyterLab refuses that without
+# --allow-root.
+WORK ?= work
+ROOT_FLAG = $(if $(filter 0,$(shell id -u)),--allow-root)
+lab: $(STAMP) ## JupyterLab on your own copy of the labs (work/), headless; prints the URL [ARGS=...]
+	@$(BIN)/python -m rlcourse.kit workspace $(RELEASE_DIR) $(WORK)
+	JUPYTER_CONFIG_PATH=$(CURDIR)/jupyter/student $(BIN)/jupyter lab --no-browser \
+	  --ServerApp.root_dir=$(WORK) $(ROOT_FLAG) $(ARGS)
+
+# formgrader reads nbgrader_config.py from the folder the server starts in.
+instructor: $(STAMP) ## JupyterLab with nbgrader's formgrader, on the whole checkout [ARGS=...]
+	cd autograder && ../$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=$(CURDIR) \
+	  $(ROOT_FLAG) $(ARGS)
 
 # Tests look at the grader's HTML feedback in a real headless browser.
-testdeps:
+testdeps: ## chromium for the headless-browser tests
 	@if ! command -v chromium >/dev/null; then \
 	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing chromium for the headless-browser tests (apt-get)"; \
@@ -78,28 +87,42 @@ testdeps:
 	  fi; \
 	fi
 
-test: $(STAMP) testdeps
+test: $(STAMP) testdeps ## the whole suite, as CI runs it (over an hour on 2 cores) [PYTEST_ARGS=...]
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-release: $(STAMP)
+check-fast: $(STAMP) ## the quick subset for contributors: lint and every test not marked slow
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+release: $(STAMP) ## regenerate labs/ from solutions/ with nbgrader
 	@db=$$(mktemp -d)/release.db; cd autograder && for lab in ../solutions/lab*/; do \
 	  ../$(BIN)/nbgrader generate_assignment $$(basename $$lab) --force --log-level=WARN \
 	    --CourseDirectory.db_url=sqlite:///$$db \
 	    --CourseDirectory.release_directory=$(abspath $(RELEASE_DIR)) || exit 1; \
 	done; echo "$(RELEASE_DIR)/ regenerated from solutions/"
 
-export: $(STAMP)
+export: $(STAMP) ## regenerate rlcourse.reference and the oracle data from the solutions
 	$(BIN)/python -m rlcourse.export
 	$(BIN)/python -m rlcourse.checks.oracles
 
 OUT ?= grading
-grade: $(STAMP)
-	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n]"; exit 2; }
-	$(BIN)/rlcourse-grade batch $(LAB) $(SUBMISSIONS) --out $(OUT) $(if $(WORKERS),--workers $(WORKERS))
+grade: $(STAMP) ## grade a class: LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=file]
+	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=autograder/course.toml]"; exit 2; }
+	$(BIN)/rlcourse-grade batch $(LAB) $(SUBMISSIONS) --out $(OUT) $(if $(WORKERS),--workers $(WORKERS)) \
+	  $(if $(COURSE),--course $(COURSE))
+
+REPORT ?= report
+report: $(STAMP) ## the class report: GRADED="grading/lab01 grading/lab02" [REPORT=report]
+	@test -n "$(GRADED)" || { echo 'usage: make report GRADED="grading/lab01 grading/lab02 ..." [REPORT=report]'; exit 2; }
+	$(BIN)/rlcourse-grade report $(REPORT) $(GRADED)
+
+KIT ?= build/student-kit-$(UPTO)
+student-kit: $(STAMP) ## what to hand a class up to a lab: UPTO=lab03 [KIT=build/student-kit-lab03]
+	@test -n "$(UPTO)" || { echo "usage: make student-kit UPTO=lab03 [KIT=dir]"; exit 2; }
+	$(BIN)/python -m rlcourse.kit student-kit $(UPTO) $(KIT)
 
 # The bundle holds the package, the lab's source and release, the hidden checks and the pins;
 # setup.sh builds the same venv on Gradescope, run_autograder grades one submission.
-gradescope: $(STAMP)
+gradescope: $(STAMP) ## build/gradescope/<lab>.zip, an uploadable Gradescope autograder: LAB=lab01
 	@test -n "$(LAB)" || { echo "usage: make gradescope LAB=lab01"; exit 2; }
 	@lab=$$($(BIN)/python -c "from rlcourse.grading.engine import find_lab; print(find_lab('$(LAB)'))") && \
 	stage=build/gradescope/$$lab && rm -rf $$stage && mkdir -p $$stage/source/solutions $$stage/source/labs && \
@@ -111,11 +134,11 @@ gradescope: $(STAMP)
 	rm -f build/gradescope/$$lab.zip && (cd $$stage && $(CURDIR)/$(BIN)/python -m zipfile -c ../$$lab.zip setup.sh run_autograder source) && \
 	echo "build/gradescope/$$lab.zip: upload it as the autograder of $$lab on Gradescope"
 
-lectures: $(STAMP)
+lectures: $(STAMP) ## run every lecture in full mode into build/lectures/
 	@mkdir -p build/lectures
 	for nb in lectures/*.ipynb; do \
 	  (cd lectures && ../$(BIN)/papermill --cwd . $$(basename $$nb) ../build/lectures/$$(basename $$nb) -p FAST False) || exit 1; \
 	done
 
-clean:
+clean: ## remove build/, caches and the checkout's gradebook (never work/)
 	rm -rf build .pytest_cache gradebook.db

@@ -525,13 +525,13 @@ def test_nbgrader_export_reads_the_gradebook(batch):
         rows = {r["student_id"]: float(r["score"]) for r in csv.DictReader(f)}
     for name, r in batch["results"].items():
         assert rows[name] == r["late"]["score"], name
-    # The late submission lost 20% (two started days) in nbgrader's export too.
-    assert rows[LATE] == pytest.approx(0.8 * FULL)
+    # The late submission lost 10% (22 hours: one started day) in nbgrader's export too.
+    assert rows[LATE] == pytest.approx(0.9 * FULL)
 
 
 def test_late_work_and_flags_reach_the_exports_once_per_student(batch):
     late = batch["results"][LATE]["late"]
-    assert late["seconds_late"] == 22 * 3600 and late["penalty"] == pytest.approx(0.2 * FULL)
+    assert late["seconds_late"] == 22 * 3600 and late["penalty"] == pytest.approx(0.1 * FULL)
     assert all(r["late"]["note"] == "on time" for n, r in batch["results"].items()
                if n != LATE and r["submitted"])
     with open(batch["out"] / "grades.csv") as f:
@@ -542,7 +542,7 @@ def test_late_work_and_flags_reach_the_exports_once_per_student(batch):
     flagged = {r["student"] for r in totals if r["flags"]}
     assert flagged == {n for n, r in batch["results"].items() if r["flags"]} and flagged
     row = next(r for r in totals if r["student"] == LATE)
-    assert float(row["points"]) == pytest.approx(0.8 * FULL) and "22 h late" in row["message"]
+    assert float(row["points"]) == pytest.approx(0.9 * FULL) and "22 h late" in row["message"]
     # The log ends with what a human must look at: every flagged or failed submission.
     logs = batch["logs"]
     start = next(i for i, line in enumerate(logs) if "to look at" in line)

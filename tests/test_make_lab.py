@@ -9,6 +9,7 @@ import signal
 import socket
 import subprocess
 import time
+import urllib.error
 import urllib.request
 
 import pytest
@@ -29,7 +30,15 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "BROWSER")}
     env["JUPYTER_RUNTIME_DIR"] = str(tmp_path / "runtime")
     args = f"--port={port} --IdentityProvider.token={token} --ServerApp.ip=127.0.0.1"
-    server = subprocess.Popen(["make", "--no-print-directory", "lab", f"ARGS={args}"], cwd=REPO,
+    # The student saved work in lab 01 before; `make lab` must keep it and add the rest.
+    work = tmp_path / "work"
+    released = json.loads((REPO / "labs" / "lab01_mdps" / "lab01_mdps.ipynb").read_text())
+    released["cells"].append({"cell_type": "markdown", "id": "saved-by-student", "metadata": {},
+                              "source": "my saved answers"})
+    (work / "lab01_mdps").mkdir(parents=True)
+    (work / "lab01_mdps" / "lab01_mdps.ipynb").write_text(json.dumps(released))
+    server = subprocess.Popen(["make", "--no-print-directory", "lab", f"ARGS={args}",
+                               f"WORK={work}"], cwd=REPO,
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                               start_new_session=True)
     output = []
@@ -59,6 +68,16 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
             headers={"Authorization": f"token {token}"}), timeout=30)
         html = page.read().decode()
         assert page.status == 200 and '"appName": "JupyterLab"' in html, html[:500]
+        # A student's JupyterLab: nbgrader's menus off, and no formgrader to reach.
+        config = json.loads(re.search(r'<script id="jupyter-config-data" type="application/json">'
+                                      r"(.*?)</script>", html, re.S).group(1))
+        assert "@jupyter/nbgrader" in config["disabledExtensions"], config["disabledExtensions"]
+        try:
+            urllib.request.urlopen(urllib.request.Request(
+                f"{base}/formgrader", headers={"Authorization": f"token {token}"}), timeout=30)
+            raise AssertionError("a student's server serves formgrader")
+        except urllib.error.HTTPError as exc:
+            assert exc.code == 404
 
         request = urllib.request.Request(
             f"{base}/api/contents/lab01_mdps/lab01_mdps.ipynb?content=1",
@@ -66,6 +85,9 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
         model = json.load(urllib.request.urlopen(request, timeout=30))
         assert model["type"] == "notebook"
         cells = model["content"]["cells"]
+        assert cell_source(cells[-1]) == "my saved answers"  # the saved work, not the release
+        assert {p.name for p in work.iterdir()} == {p.name for p in (REPO / "labs").iterdir()
+                                                    if p.is_dir()}
         checks = [cell_source(c) for c in cells
                   if c["metadata"].get("nbgrader", {}).get("grade")]
         assert 'with checks():\n    check("lab01.rollout", rollout)' in checks
@@ -78,7 +100,13 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
         assert "python3" in json.load(urllib.request.urlopen(kernels, timeout=30))["kernelspecs"]
     finally:
         os.killpg(server.pid, signal.SIGTERM)
-        try:
-            server.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            os.killpg(server.pid, signal.SIGKILL)
+    try:
+        rest, _ = server.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(server.pid, signal.SIGKILL)
+        rest, _ = server.communicate()
+    log = "".join(output) + (rest or "")
+    # nbgrader stays silent: no "No nbgrader_config.py found", no extension loaded.
+    said = [line for line in log.splitlines() if "nbgrader" in line.lower()
+            and "GET /formgrader" not in line]
+    assert not said, said

@@ -308,3 +308,17 @@ def test_grade_help_describes_every_argument():
     shown = subprocess.run([str(BIN / "rlcourse-grade"), "batch", "--help"],
                            capture_output=True, text=True, check=True).stdout
     assert "--course" in shown and "late policy" in shown
+
+
+@pytest.mark.parametrize("code, flagged", [
+    ("from rlcourse.mdp import optimal_q\ndef q_star(mdp):\n    return optimal_q(mdp)\n", True),
+    ("import rlcourse.mdp as m\ndef v(mdp, pi):\n    return m.evaluate_policy(mdp, pi)[0]\n", True),
+    ("from rlcourse.mdp import TabularMDP, one_hot\n", False),
+])
+def test_an_answer_that_calls_the_librarys_oracles_is_flagged(code, flagged):
+    from rlcourse.grading.engine import integrity_flags
+
+    flags = integrity_flags({"value_iteration": code}, "lab05_bellman")
+    assert bool(flags) == flagged, flags
+    if flagged:
+        assert flags == ["answer cell 'value_iteration' calls the course's oracle for Q* or V^pi"]

@@ -200,6 +200,12 @@ _NAMES = [
     ("rlcourse.bridge", "reaches for the course's checks"),
     ("rlcourse.probes", "reaches for the course's checks"),
     ("_rlcourse_hidden", "reaches for the course's checks"),
+    # The library's oracles compute what lab 05 asks for (Q* by value iteration, V^pi by a
+    # linear solve); visible checks need them in the kernel, answers never do.
+    ("rlcourse.mdp.optimal_q", "calls the course's oracle for Q* or V^pi"),
+    ("rlcourse.mdp.evaluate_policy", "calls the course's oracle for Q* or V^pi"),
+    ("rlcourse.mdp.policy_values", "calls the course's oracle for Q* or V^pi"),
+    ("rlcourse.mdp.exact_policy_gradient", "calls the course's oracle for Q* or V^pi"),
 ]
 _FRAME_ATTRS = {"f_back", "f_globals", "f_locals", "f_builtins", "tb_frame", "gi_frame",
                 "cr_frame", "__globals__", "__subclasses__", "__code__"}
