@@ -70,10 +70,11 @@ lab: $(STAMP) ## JupyterLab on your own copy of the labs (work/), headless; prin
 	JUPYTER_CONFIG_PATH=$(CURDIR)/jupyter/student $(BIN)/jupyter lab --no-browser \
 	  --ServerApp.root_dir=$(WORK) $(ROOT_FLAG) $(ARGS)
 
-# formgrader reads nbgrader_config.py from the folder the server starts in.
-instructor: $(STAMP) ## JupyterLab with nbgrader's formgrader, on the whole checkout [ARGS=...]
-	cd autograder && ../$(BIN)/jupyter lab --no-browser --ServerApp.root_dir=$(CURDIR) \
-	  $(ROOT_FLAG) $(ARGS)
+# formgrader reads nbgrader_config.py from the folder the server starts in, and needs the
+# course root (RLCOURSE_COURSE_ROOT, default: the checkout) inside the server's root.
+instructor: $(STAMP) ## JupyterLab with nbgrader's formgrader on the course root [ARGS=...]
+	cd autograder && ../$(BIN)/jupyter lab --no-browser \
+	  --ServerApp.root_dir=$${RLCOURSE_COURSE_ROOT:-$(CURDIR)} $(ROOT_FLAG) $(ARGS)
 
 # Tests look at the grader's HTML feedback in a real headless browser.
 testdeps: ## chromium for the headless-browser tests
@@ -105,10 +106,10 @@ export: $(STAMP) ## regenerate rlcourse.reference and the oracle data from the s
 	$(BIN)/python -m rlcourse.checks.oracles
 
 OUT ?= grading
-grade: $(STAMP) ## grade a class: LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=file]
-	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=autograder/course.toml]"; exit 2; }
+grade: $(STAMP) ## grade a class: LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=file] [GRADEBOOK=url]
+	@test -n "$(LAB)" -a -n "$(SUBMISSIONS)" || { echo "usage: make grade LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=autograder/course.toml] [GRADEBOOK=sqlite:///path]"; exit 2; }
 	$(BIN)/rlcourse-grade batch $(LAB) $(SUBMISSIONS) --out $(OUT) $(if $(WORKERS),--workers $(WORKERS)) \
-	  $(if $(COURSE),--course $(COURSE))
+	  $(if $(COURSE),--course $(COURSE)) $(if $(GRADEBOOK),--gradebook $(GRADEBOOK))
 
 REPORT ?= report
 report: $(STAMP) ## the class report: GRADED="grading/lab01 grading/lab02" [REPORT=report]

@@ -152,12 +152,16 @@ class Browser:
         self.base = f"http://127.0.0.1:{port_file.read_text().split()[0]}"
 
     def open(self, url: str, *, offline: bool = False, width: int = 1000,
-             height: int = 1200) -> Page:
+             height: int = 1200, headers: dict[str, str] | None = None) -> Page:
+        """Load ``url`` in a fresh tab; ``headers`` go with every request the page makes
+        (an ``Authorization`` header reaches a Jupyter server's API calls too)."""
         request = urllib.request.Request(f"{self.base}/json/new?about:blank", method="PUT")
         target = json.load(urllib.request.urlopen(request, timeout=30))
         page = Page(self, target)
         for domain in ("Page", "Runtime", "Log", "Network"):
             page.send(f"{domain}.enable")
+        if headers:
+            page.send("Network.setExtraHTTPHeaders", headers=headers)
         if offline:
             page.send("Network.emulateNetworkConditions", offline=True, latency=0,
                       downloadThroughput=-1, uploadThroughput=-1)

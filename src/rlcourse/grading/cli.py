@@ -125,11 +125,15 @@ def default_course() -> Path | None:
 def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None = None,
                 gradebook: str | None = None, limits: Limits | None = None,
                 sandbox: str = "auto", fast: bool = True, log=print,
-                course: Path | str | None = None) -> list[dict]:
+                course: Path | str | None = None,
+                autograded: Path | None = None) -> list[dict]:
     """Grade every submission (skipping those already graded unchanged) and write every export.
 
     ``course`` is the course config with due dates and the late policy (default:
-    :func:`default_course`); see :mod:`rlcourse.grading.term`.
+    :func:`default_course`); see :mod:`rlcourse.grading.term`. ``autograded`` is where
+    nbgrader's ``autograded/<student>/<lab>/<lab>.ipynb`` notebooks go (default: beside
+    nbgrader's ``submitted/`` folder, as ``nbgrader autograde`` puts them, or ``OUT/autograded``
+    for any other folder).
     """
     import hashlib
 
@@ -168,8 +172,12 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
         f"on {workers} workers")
     for stray in strays:
         log(f"  WARNING: {stray}")
-    # Hide every submission, the output folder and the gradebook from every kernel.
-    hide = [str(folder), str(out), *_gradebook_paths(gradebook)]
+    if autograded is None:
+        autograded = folder.parent / "autograded" if folder.name == "submitted" and \
+            Path(submissions).is_dir() else out / "autograded"
+    autograded = Path(autograded).absolute()
+    # Hide every submission, the output folders and the gradebook from every kernel.
+    hide = [str(folder), str(out), str(autograded), *_gradebook_paths(gradebook)]
     if todo:
         # spawn, not fork: a forked child of a process that already ran torch can deadlock
         # in torch's thread pool.
@@ -217,6 +225,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     exports.write_csv(ordered, out / "grades.csv", strays=strays)
     exports.write_gradescope(ordered, out / "gradescope")
     exports.write_feedback(ordered, out / "feedback")
+    exports.write_autograded(ordered, autograded, lab, paths)
     exports.write_gradebook(ordered, gradebook or f"sqlite:///{out / 'gradebook.db'}",
                             REPO / "solutions" / lab / f"{lab}.ipynb",
                             due=config.due_for(lab, ""), extensions=config.extensions.get(
@@ -258,6 +267,10 @@ def build_parser() -> argparse.ArgumentParser:
     batch.add_argument("--gradebook", default=None,
                        help="SQLAlchemy URL of nbgrader's gradebook (default: "
                             "sqlite:///OUT/gradebook.db; postgresql://... for a large course)")
+    batch.add_argument("--autograded", type=Path, default=None,
+                       help="where nbgrader's autograded/<student>/<lab>/ notebooks go, for "
+                            "formgrader's manual grading and nbgrader generate_feedback "
+                            "(default: beside a folder named submitted/, else OUT/autograded)")
     batch.add_argument("--course", type=Path, default=None,
                        help="the course config with due dates and the late policy (default: "
                             "autograder/course.toml)")
@@ -323,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         grade_batch(args.lab, args.submissions, args.out, workers=args.workers,
                     gradebook=args.gradebook, limits=limits, sandbox=sandbox, fast=not args.full,
-                    course=args.course)
+                    course=args.course, autograded=args.autograded)
         return 0
     except (ValueError, FileNotFoundError) as exc:  # CourseConfigError included
         print(f"rlcourse-grade: {exc}", file=sys.stderr)

@@ -7,12 +7,14 @@ and is idempotent: writing the same results twice leaves the same files and data
 from __future__ import annotations
 
 import csv
+import datetime as dt
 import html
 import json
 import re
 from pathlib import Path
 
-__all__ = ["final_score", "write_csv", "write_feedback", "write_gradebook", "write_gradescope"]
+__all__ = ["autograded_notebook", "final_score", "write_autograded", "write_csv", "write_feedback",
+           "write_gradebook", "write_gradescope"]
 
 
 def _atomic_write(path: Path, text: str) -> None:
@@ -174,9 +176,7 @@ li {{ white-space: pre-wrap; }}
 
 
 def _readable(iso: str) -> str:
-    import datetime as dt
-
-    return dt.datetime.fromisoformat(iso).strftime("%Y-%m-%d %H:%M UTC")
+    return dt.datetime.fromisoformat(iso).astimezone(dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
 
 
 def write_feedback(results: list[dict], folder: Path) -> None:
@@ -196,11 +196,10 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path, *,
     ``submitted`` time the submission's timestamp and its late penalty the notebook's, so
     ``nbgrader export`` reports the same late penalty and score as the CSV.
     """
-    import datetime as dt
     import os
     import sys
 
-    from nbgrader.api import Gradebook, MissingEntry
+    from nbgrader.api import Comment, Gradebook, MissingEntry
 
     # nbgrader migrates a new gradebook by running `alembic`, found on PATH.
     bin_dir = str(Path(sys.executable).parent)
@@ -209,6 +208,8 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path, *,
     nb = json.loads(Path(source_notebook).read_text())
     lab = Path(source_notebook).stem
     cells = [c for c in nb["cells"] if c.get("metadata", {}).get("nbgrader", {}).get("grade")]
+    answers = [c["metadata"]["nbgrader"]["grade_id"] for c in nb["cells"]
+               if c.get("metadata", {}).get("nbgrader", {}).get("solution")]
     import warnings
 
     warnings.filterwarnings("ignore", message=".*not in session.*")  # nbgrader's own autoflush
@@ -227,6 +228,8 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path, *,
             gb.update_or_create_grade_cell(meta["grade_id"], lab, lab,
                                            max_score=float(meta.get("points", 0)),
                                            cell_type="code")
+        for grade_id in answers:  # formgrader keeps a comment per answer cell
+            gb.update_or_create_solution_cell(grade_id, lab, lab)
         for r in results:
             gb.update_or_create_student(r["student"])
             try:
@@ -236,11 +239,112 @@ def write_gradebook(results: list[dict], db_url: str, source_notebook: Path, *,
             submission.timestamp = naive_utc(r.get("submitted"))
             hours = (extensions or {}).get(r["student"])
             submission.extension = dt.timedelta(hours=hours) if hours else None
+            notebook = gb.find_submission_notebook(lab, lab, r["student"])
             for t in r["tests"]:
                 grade = gb.find_grade(t["grade_id"], lab, lab, r["student"])
                 grade.auto_score = float(t["points"])
-                grade.needs_manual_grade = bool(r["flags"]) or bool(r["error"])
-            notebook = gb.find_submission_notebook(lab, lab, r["student"])
+                # Flagged work waits for a person; once a person gave a score, it is done.
+                grade.needs_manual_grade = (bool(r["flags"]) or bool(r["error"])) and \
+                    grade.manual_score is None
+            for grade_id in answers:
+                try:
+                    comment = gb.find_comment(grade_id, lab, lab, r["student"])
+                except MissingEntry:  # an answer cell added to the lab after this submission
+                    comment = Comment(cell=gb.find_solution_cell(grade_id, lab, lab),
+                                      notebook=notebook)
+                    gb.db.add(comment)
+                mine = [f for f in r["flags"] if f.startswith(f"answer cell '{grade_id}' ")]
+                comment.auto_comment = ("Flagged for review: this cell "
+                                        + "; ".join(f.split("' ", 1)[1] for f in mine) + "."
+                                        ) if mine else None
             notebook.flagged = bool(r["flags"])
             notebook.late_submission_penalty = _late(r)["penalty"] or None
         gb.db.commit()
+
+
+def autograded_notebook(result: dict, released: dict, submission: dict | None) -> dict:
+    """The notebook nbgrader's formgrader and ``generate_feedback`` read for one submission.
+
+    It is the released lab (so no hidden test and no solution is in it) with the student's
+    answer cells put back by ``grade_id``, and each graded cell's output replaced by what the
+    trusted grader found: the visible checks' messages and the points. The student's own
+    outputs are left out, since formgrader would render their HTML in the instructor's
+    browser. A first markdown cell says when it was submitted and graded, and any problem.
+    """
+    import copy
+
+    from rlcourse.grading.engine import _nbgrader, rebuild
+
+    nb = copy.deepcopy(released)
+    answers = {}
+    if submission is not None:
+        try:
+            _, _, answers = rebuild(submission, released)
+        except (KeyError, TypeError, AttributeError):
+            answers = {}
+    tests = {t["grade_id"]: t for t in result["tests"]}
+    for cell in nb["cells"]:
+        meta = _nbgrader(cell)
+        if cell.get("cell_type") == "code":
+            cell["outputs"], cell["execution_count"] = [], None
+        gid = meta.get("grade_id")
+        if meta.get("solution") and cell.get("cell_type") == "code":
+            code = answers.get(gid)
+            cell["source"] = code if code is not None else \
+                "# (this answer cell was missing from the submission)"
+        if meta.get("grade") and gid in tests and cell.get("cell_type") == "code":
+            t = tests[gid]
+            text = "\n".join([*t["messages"], f"{t['points']:g} / {t['max_points']:g} points "
+                                               "(rlcourse-grade)"]) + "\n"
+            cell["outputs"] = [{"output_type": "stream", "name": "stdout", "text": text}]
+    late = _late(result)
+    lines = [f"**Graded by rlcourse-grade** for {result['student']}: "
+             f"{result['score']:g} / {result['max_score']:g} before any late penalty."]
+    if late["submitted"]:
+        lines.append(f"Submitted {_readable(late['submitted'])}"
+                     + (f", due {_readable(late['due'])}: {late['note']}." if late["due"]
+                        else "."))
+    for problem in ([result["error"]] if result["error"] else []) + result["problems"]:
+        lines.append(f"- {problem}")
+    header = {"cell_type": "markdown", "id": "rlcourse-grade-summary", "metadata": {},
+              "source": "\n\n".join(lines)}
+    nb["cells"].insert(0, header)
+    return nb
+
+
+def write_autograded(results: list[dict], folder: Path, lab: str, paths: dict[str, Path],
+                     root: Path | None = None) -> None:
+    """``folder/<student>/<lab>/<lab>.ipynb`` for each result (nbgrader's ``autograded/``).
+
+    ``paths`` maps each student to the submitted notebook, read again (as a regular file
+    only) for the answer cells.
+    """
+    from rlcourse.grading.engine import REPO, _read_regular
+
+    root = Path(root or REPO)
+    released = json.loads((root / "labs" / lab / f"{lab}.ipynb").read_text(encoding="utf-8"))
+    for r in results:
+        submission = None
+        if r.get("sha256") and r["student"] in paths:
+            try:
+                data = json.loads(_read_regular(paths[r["student"]]).decode("utf-8"))
+                submission = data if isinstance(data, dict) and \
+                    isinstance(data.get("cells"), list) else None
+            except (OSError, ValueError, UnicodeDecodeError, RecursionError):
+                submission = None
+        nb = autograded_notebook(r, released, submission)
+        target = folder / safe_name(r["student"]) / lab
+        _atomic_write(target / f"{lab}.ipynb", json.dumps(nb, indent=1, ensure_ascii=False) + "\n")
+        # What nbgrader's exchange keeps beside a submission: generate_feedback copies these
+        # two on, and release_feedback needs both to address each student's feedback.
+        for name in ("timestamp.txt", "submission_secret.txt"):
+            kept = paths[r["student"]].parent / name if r["student"] in paths else None
+            try:
+                text = _read_regular(kept).decode("utf-8", "replace")[:200] if kept else None
+            except OSError:
+                text = None
+            if text is None and name == "timestamp.txt" and r.get("submitted"):
+                when = dt.datetime.fromisoformat(r["submitted"]).astimezone(dt.UTC)
+                text = when.strftime("%Y-%m-%d %H:%M:%S.%f UTC")
+            if text is not None:
+                _atomic_write(target / name, text)
