@@ -128,9 +128,10 @@ def execute(name: str, tmp_path: Path) -> tuple[dict, float]:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", EXECUTED)
 def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path):
+    # No time limit on the whole run: a slow machine is not a failure. A hung cell is one, and
+    # papermill stops it after its execution_timeout (600 s) with a message naming the cell.
     nb, seconds = execute(name, tmp_path)
     print(f"{name}: {seconds:.1f} s in fast mode")
-    assert seconds < 600
     injected = [c for c in nb["cells"] if "injected-parameters" in c["metadata"].get("tags", [])]
     assert injected, "papermill did not inject the parameters"
     for cell in nb["cells"]:

@@ -30,7 +30,9 @@ def importable(name):
 def connect():
     socket.create_connection(("1.1.1.1", 80), timeout=2)
 def loopback():
-    socket.create_connection(("127.0.0.1", 22), timeout=2)
+    # A listener the test itself holds open on the grader's loopback: reachable from any
+    # process that shares the grader's network, refused inside a network namespace.
+    socket.create_connection(("127.0.0.1", %(port)d), timeout=2)
 def fill_tmp():
     with open("/tmp/big", "wb") as f:
         for _ in range(64):
@@ -84,12 +86,27 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     hidden, shown, replace = sandbox_paths(REPO, "lab03_policy_gradients", [], stub)
     limits = Limits(cell_seconds=60, tmp_bytes=32 * 2**20)
     kernel = SandboxedKernel(tmp_path / "work", hidden, limits, show=shown, replace=replace)
+    import socket
+    import subprocess
+    import sys
+
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(8)
+    values = {"repo": str(REPO), "elsewhere": str(elsewhere), "sockets": str(tmp_path / "work"),
+              "port": listener.getsockname()[1]}
     try:
+        # The probe can fail: its loopback test, run outside the sandbox, reaches the listener.
+        probe = PROBE % values
+        loopback = probe[probe.index("def loopback():"):probe.index("def fill_tmp():")]
+        plain = subprocess.run([sys.executable, "-c", f"import socket\n{loopback}\nloopback()"],
+                               capture_output=True, text=True, timeout=60)
+        assert plain.returncode == 0, plain.stderr[-2000:]
         kernel.start()
-        out = kernel.execute(PROBE % {"repo": str(REPO), "elsewhere": str(elsewhere),
-                                      "sockets": str(tmp_path / "work")})
+        out = kernel.execute(probe)
     finally:
         kernel.shutdown()
+        listener.close()
     assert out.status == "ok", out.error
     report = json.loads(out.stdout.split("REPORT", 1)[1])
     assert report["solutions"] in (None, [])
