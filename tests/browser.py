@@ -77,19 +77,23 @@ class Page:
         elif method == "Page.loadEventFired":
             self._loaded = True
 
-    def wait_loaded(self, timeout: float = 60) -> None:
-        deadline = time.monotonic() + timeout
-        self.ws.settimeout(1)
+    def _pump(self, seconds: float, poll: float, until=lambda: False) -> None:
+        """Record the page's events for ``seconds``, or until ``until()`` holds."""
         import websocket
 
+        deadline = time.monotonic() + seconds
+        self.ws.settimeout(poll)
         try:
-            while not self._loaded and time.monotonic() < deadline:
+            while not until() and time.monotonic() < deadline:
                 try:
                     self._event(json.loads(self.ws.recv()))
                 except websocket.WebSocketTimeoutException:
                     continue
         finally:
             self.ws.settimeout(60)
+
+    def wait_loaded(self, timeout: float = 60) -> None:
+        self._pump(timeout, 1, until=lambda: self._loaded)
         assert self._loaded, f"{self.target.get('url')} did not finish loading in {timeout:g} s"
 
     def evaluate(self, expression: str):
@@ -103,18 +107,7 @@ class Page:
 
     def settle(self, seconds: float = 0.5) -> None:
         """Read events for a while (late console errors, lazy images)."""
-        import websocket
-
-        deadline = time.monotonic() + seconds
-        self.ws.settimeout(0.1)
-        try:
-            while time.monotonic() < deadline:
-                try:
-                    self._event(json.loads(self.ws.recv()))
-                except websocket.WebSocketTimeoutException:
-                    continue
-        finally:
-            self.ws.settimeout(60)
+        self._pump(seconds, 0.1)
 
     def screenshot(self, path: Path) -> Path:
         data = self.send("Page.captureScreenshot", format="png", captureBeyondViewport=True)
@@ -191,3 +184,53 @@ class Browser:
 IMAGES_LOADED = """Promise.all([...document.images].map(img => img.complete ? null :
   new Promise(done => { img.onload = img.onerror = done; })))
   .then(() => [...document.images].map(img => ({alt: img.alt, width: img.naturalWidth})))"""
+
+
+class Formgrader:
+    """nbgrader's formgrader, run for real: a Jupyter server started in ``autograder/`` (where
+    ``nbgrader_config.py`` is) on a free local port, serving ``root``.
+
+    ``env`` carries ``RLCOURSE_COURSE_ROOT`` and ``RLCOURSE_GRADEBOOK``. :meth:`api` polls
+    a formgrader API path until the server answers with JSON.
+    """
+
+    token = "formgrader-test"
+
+    def __init__(self, root: Path, env: dict, runtime: Path):
+        import socket
+
+        from tests.conftest import BIN, REPO
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.base = f"http://127.0.0.1:{port}"
+        self.headers = {"Authorization": f"token {self.token}"}
+        # port_retries=0: if the port was taken meanwhile, fail rather than serve on another.
+        self.server = subprocess.Popen(
+            [str(BIN / "jupyter"), "server", "--no-browser", "--allow-root", f"--port={port}",
+             "--ServerApp.port_retries=0", f"--IdentityProvider.token={self.token}",
+             f"--ServerApp.root_dir={root}"],
+            env={**env, "JUPYTER_RUNTIME_DIR": str(runtime)}, cwd=REPO / "autograder",
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+
+    def api(self, path: str, tries: int = 120):
+        request = urllib.request.Request(f"{self.base}/formgrader/api/{path}",
+                                         headers=self.headers)
+        for _ in range(tries):
+            try:
+                return json.load(urllib.request.urlopen(request, timeout=10))
+            except (OSError, ValueError):
+                assert self.server.poll() is None, "the formgrader server exited"
+                time.sleep(0.5)
+        raise AssertionError(f"formgrader never answered {path}")
+
+    def __enter__(self) -> Formgrader:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import os
+        import signal
+
+        os.killpg(self.server.pid, signal.SIGTERM)
+        self.server.wait(timeout=30)

@@ -722,45 +722,15 @@ def test_submissions_are_found_in_every_layout(tmp_path):
 
 
 def test_formgrader_shows_the_grades_unchanged(batch, tmp_path):
-    import os
-    import signal
-    import subprocess
-    import time
-    import urllib.request
+    from tests.browser import Formgrader
 
-    from tests.conftest import BIN
-    from tests.test_make_lab import free_port
-
-    port, token = free_port(), "formgrader-test"
-    env = {**os.environ, "RLCOURSE_GRADEBOOK": f"sqlite:///{batch['out'] / 'gradebook.db'}",
-           "JUPYTER_RUNTIME_DIR": str(tmp_path / "runtime")}
-    # port_retries=0: if the port was taken meanwhile, fail rather than serve on another one.
-    server = subprocess.Popen(
-        [str(BIN / "jupyter"), "server", "--no-browser", "--allow-root", f"--port={port}",
-         "--ServerApp.port_retries=0", f"--IdentityProvider.token={token}",
-         f"--ServerApp.root_dir={REPO / 'autograder'}"],
-        env=env, cwd=REPO / "autograder",  # formgrader reads nbgrader_config.py from its cwd
-        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    try:
-        url = f"http://127.0.0.1:{port}/formgrader/api/submissions/{LAB}"
-        request = urllib.request.Request(url, headers={"Authorization": f"token {token}"})
-        rows = None
-        for _ in range(120):
-            try:
-                rows = json.load(urllib.request.urlopen(request, timeout=10))
-                break
-            except (OSError, ValueError):
-                assert server.poll() is None, "the formgrader server exited"
-                time.sleep(0.5)
-        assert rows is not None, "formgrader never answered"
-        shown = {row["student"]: (row["score"], row["max_score"], row["autograded"])
-                 for row in rows}
-        assert set(shown) == set(batch["results"]), sorted(set(batch["results"]) ^ set(shown))
-        for name, r in batch["results"].items():
-            assert shown[name] == (r["score"], r["max_score"], True), name
-    finally:
-        os.killpg(server.pid, signal.SIGTERM)
-        server.wait(timeout=30)
+    env = {**os.environ, "RLCOURSE_GRADEBOOK": f"sqlite:///{batch['out'] / 'gradebook.db'}"}
+    with Formgrader(REPO / "autograder", env, tmp_path / "runtime") as formgrader:
+        rows = formgrader.api(f"submissions/{LAB}")
+    shown = {row["student"]: (row["score"], row["max_score"], row["autograded"]) for row in rows}
+    assert set(shown) == set(batch["results"]), sorted(set(batch["results"]) ^ set(shown))
+    for name, r in batch["results"].items():
+        assert shown[name] == (r["score"], r["max_score"], True), name
 
 
 @pytest.fixture

@@ -59,8 +59,15 @@ def run_autograder(bundle, tmp_path, submission: bytes | None, link=None) -> dic
 def test_the_bundle_grades_the_solution_full_marks(bundle, tmp_path):
     results = run_autograder(bundle, tmp_path, solution_path("lab01_mdps").read_bytes())
     assert results["score"] == 10.0
-    assert [t["name"] for t in results["tests"]] == ["check_rollout", "check_estimate_return",
-                                                     "check_distributions", "check_cem"]
+    # Each graded cell is a Gradescope test, named by its exercise's title in the notebook.
+    from rlcourse.grading.engine import exercise_titles
+    from tests.conftest import load_notebook
+
+    titles = exercise_titles(load_notebook(solution_path("lab01_mdps")))
+    assert [t["name"] for t in results["tests"]] == [
+        titles[g] for g in ("check_rollout", "check_estimate_return", "check_distributions",
+                            "check_cem")]
+    assert results["tests"][0]["name"] == "(a) Rolling out a policy"
     assert all(t["score"] == t["max_score"] for t in results["tests"])
 
 

@@ -13,10 +13,8 @@ import csv
 import json
 import os
 import shutil
-import signal
 import subprocess
 import time
-import urllib.request
 
 import pytest
 
@@ -55,19 +53,11 @@ def saved_from_release(released: dict, answers: dict[str, str]) -> dict:
     return nb
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_a_term_from_release_to_feedback(tmp_path):
     from nbgrader.api import Gradebook
 
     from rlcourse.grading import report
-    from tests.browser import IMAGES_LOADED, Browser
+    from tests.browser import IMAGES_LOADED, Browser, Formgrader
 
     course = tmp_path / "course"
     shutil.copytree(REPO / "solutions" / LAB, course / "solutions" / LAB)
@@ -119,35 +109,15 @@ def test_a_term_from_release_to_feedback(tmp_path):
     assert any(cell_source(c).startswith(FLAG_LINE) for c in mallory_nb["cells"])
 
     # 4. Manual review of the flagged cell in formgrader, in a real browser.
-    port, token = free_port(), "term-test"
-    server = subprocess.Popen(
-        [str(BIN / "jupyter"), "server", "--no-browser", "--allow-root", f"--port={port}",
-         "--ServerApp.port_retries=0", f"--IdentityProvider.token={token}",
-         f"--ServerApp.root_dir={course}"],
-        env={**env, "JUPYTER_RUNTIME_DIR": str(tmp_path / "runtime")},
-        cwd=REPO / "autograder", stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        start_new_session=True)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        api = urllib.request.Request(f"{base}/formgrader/api/submitted_notebooks/{LAB}/{LAB}",
-                                     headers={"Authorization": f"token {token}"})
-        rows = None
-        for _ in range(120):
-            try:
-                rows = json.load(urllib.request.urlopen(api, timeout=10))
-                break
-            except (OSError, ValueError):
-                assert server.poll() is None, "the formgrader server exited"
-                time.sleep(0.5)
-        assert rows is not None, "formgrader never answered"
-        listed = {r["student"]: r for r in rows}
+    with Formgrader(course, env, tmp_path / "runtime") as formgrader:
+        base, auth = formgrader.base, formgrader.headers
+        listed = {r["student"]: r for r in formgrader.api(f"submitted_notebooks/{LAB}/{LAB}")}
         assert set(listed) == set(STAMPS)
         assert listed["mallory"]["needs_manual_grade"] and listed["mallory"]["flagged"]
         assert not listed["alice"]["needs_manual_grade"]
         grade_id = next(c["metadata"]["nbgrader"]["grade_id"] for c in released["cells"]
                         if c["metadata"].get("nbgrader", {}).get("grade"))
         with Browser() as browser:
-            auth = {"Authorization": f"token {token}"}
             page = browser.open(f"{base}/formgrader/gradebook/{LAB}/{LAB}", headers=auth)
             try:
                 # formgrader lists submissions by anonymous id until "Show All Names".
@@ -199,9 +169,6 @@ def test_a_term_from_release_to_feedback(tmp_path):
                 assert others == [], others
             finally:
                 page.close()
-    finally:
-        os.killpg(server.pid, signal.SIGTERM)
-        server.wait(timeout=30)
     with Gradebook(db) as gb:
         grade = gb.find_grade(grade_id, LAB, LAB, "mallory")
         assert grade.manual_score == full_points(released, grade_id) - 1

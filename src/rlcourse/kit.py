@@ -196,6 +196,9 @@ def student_kit(upto: str, out: Path, root: Path = REPO) -> dict:
         "\tJUPYTER_CONFIG_PATH=$(CURDIR)/jupyter/student $(BIN)/jupyter lab --no-browser "
         "--ServerApp.root_dir=work $(if $(filter 0,$(shell id -u)),--allow-root) $(ARGS)\n")
     (out / "Makefile").write_text(kit_makefile)
+    # If the class keeps the kit in git, answers and the venv stay out of it.
+    (out / ".gitignore").write_text(".venv/\nwork/\n__pycache__/\n*.egg-info/\n"
+                                    ".ipynb_checkpoints/\n")
     lab_names = [lab.name for lab in labs]
     readme = [f"# Deep RL course: labs 01 to {number:02d}", "",
               "Run `make lab` (Python 3.11): it installs the course's packages into `.venv`, "
