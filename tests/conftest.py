@@ -233,3 +233,49 @@ def mutant_first_failure(lab: str, mutant, seed: int, mode: str = "direct"):
             if not verdict.passed:
                 return verdict
     return None
+
+
+@pytest.fixture
+def postgres():
+    """A throwaway PostgreSQL server on a Unix socket, run as the `postgres` user."""
+    import glob
+    import os
+    import pwd
+    import shutil
+    import subprocess
+
+    bins = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
+    if not bins:
+        pytest.skip("PostgreSQL server binaries are not installed (Debian: postgresql)")
+    bindir = Path(bins[-1]).parent
+    try:
+        user = pwd.getpwnam("postgres")
+    except KeyError:
+        pytest.skip("no postgres user to run the server as")
+    import tempfile
+
+    # pytest's own tmp folders are private to root; the server runs as postgres.
+    top = Path(tempfile.mkdtemp(prefix="rlcourse-pg-"))
+    os.chmod(top, 0o755)
+    data, sockets = top / "pgdata", top / "pgsock"
+    sockets.mkdir()
+    os.chown(sockets, user.pw_uid, user.pw_gid)
+
+    def as_postgres(*cmd):
+        return subprocess.run(["setpriv", f"--reuid={user.pw_uid}", f"--regid={user.pw_gid}",
+                               "--init-groups", *cmd], capture_output=True, text=True, timeout=120)
+
+    data.mkdir()
+    os.chown(data, user.pw_uid, user.pw_gid)
+    init = as_postgres(str(bindir / "initdb"), "-D", str(data), "-A", "trust", "-U", "postgres")
+    assert init.returncode == 0, init.stderr
+    start = as_postgres(str(bindir / "pg_ctl"), "-D", str(data), "-w", "-o",
+                        f"-k {sockets} -c listen_addresses=''", "-l", str(data / "log"), "start")
+    assert start.returncode == 0, start.stderr + start.stdout
+    try:
+        made = as_postgres(str(bindir / "createdb"), "-h", str(sockets), "-U", "postgres", "course")
+        assert made.returncode == 0, made.stderr
+        yield f"postgresql://postgres@/course?host={sockets}"
+    finally:
+        as_postgres(str(bindir / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop")
+        shutil.rmtree(top, ignore_errors=True)

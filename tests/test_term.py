@@ -322,3 +322,30 @@ def test_an_answer_that_calls_the_librarys_oracles_is_flagged(code, flagged):
     assert bool(flags) == flagged, flags
     if flagged:
         assert flags == ["answer cell 'value_iteration' calls the course's oracle for Q* or V^pi"]
+
+
+def test_the_term_reaches_a_postgresql_gradebook(course, postgres):
+    """Due dates, timestamps, extensions, penalties, comments and a reviewer's score, in
+    PostgreSQL as in SQLite (the server is a throwaway one; see tests/conftest.py)."""
+    from nbgrader.api import Gradebook
+
+    rs = [r for r in batch(course) if r["student"] != "=dave"]
+    for _ in range(2):  # idempotent
+        exports.write_gradebook(rs, postgres, solution_path(LAB), due=course.due["lab01"],
+                                extensions={"carol": 48})
+    with Gradebook(postgres) as gb:
+        bob = gb.find_submission(LAB, "bob")
+        assert bob.timestamp == dt.datetime(2027, 1, 19, 23, 0)  # naive UTC, as nbgrader keeps
+        assert bob.assignment.duedate == dt.datetime(2027, 1, 18, 17, 0)
+        assert gb.find_submission_notebook(LAB, LAB, "bob").late_submission_penalty == \
+            pytest.approx(1.6)
+        comment = gb.find_comment("rollout", LAB, LAB, "mallory")
+        assert comment.auto_comment == "Flagged for review: this cell reads sys.modules."
+        grade = gb.find_grade("check_rollout", LAB, LAB, "mallory")
+        assert grade.needs_manual_grade
+        grade.manual_score = 3.0  # a reviewer's decision
+        gb.db.commit()
+    exports.write_gradebook(rs, postgres, solution_path(LAB), due=course.due["lab01"])
+    with Gradebook(postgres) as gb:
+        grade = gb.find_grade("check_rollout", LAB, LAB, "mallory")
+        assert grade.manual_score == 3.0 and not grade.needs_manual_grade
