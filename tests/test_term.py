@@ -13,6 +13,7 @@ import csv
 import datetime as dt
 import json
 import os
+import re
 import subprocess
 
 import pytest
@@ -349,3 +350,15 @@ def test_the_term_reaches_a_postgresql_gradebook(course, postgres):
     with Gradebook(postgres) as gb:
         grade = gb.find_grade("check_rollout", LAB, LAB, "mallory")
         assert grade.manual_score == 3.0 and not grade.needs_manual_grade
+
+
+def test_make_help_lists_every_target_with_what_it_does():
+    shown = subprocess.run(["make", "--no-print-directory", "help"], cwd=REPO,
+                           capture_output=True, text=True, check=True, timeout=60).stdout
+    phony = re.search(r"^\.PHONY:(.*?)(?<!\\)$", (REPO / "Makefile").read_text(),
+                      re.M | re.S).group(1).replace("\\\n", " ").split()
+    listed = {line.split()[0]: line.split(None, 1)[1] for line in shown.splitlines()
+              if line.startswith("  ") and line.split()}
+    assert set(listed) == set(phony), set(listed) ^ set(phony)
+    assert all(len(text.split()) >= 3 for text in listed.values()), listed
+    assert not any(line.lstrip().startswith(("#", "$(", "@")) for line in shown.splitlines())
