@@ -209,8 +209,9 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
         exports._atomic_write(out / "results" / f"{exports.safe_name(r['student'])}.json",
                               json.dumps(r, indent=1))
     late = [r for r in ordered if r["late"]["penalty"] > 0]
-    if config.due.get(lab[:5]):
-        log(f"due {config.due[lab[:5]].isoformat()} ({config.describe()}): "
+    due = config.due_for(lab, "")  # the lab's own due date, before any extension
+    if due:
+        log(f"due {due.isoformat()} ({config.describe()}): "
             f"{sum(r['late']['seconds_late'] > 0 for r in ordered)} late, "
             f"{len(late)} penalized")
     needs = term.attention(ordered)
@@ -228,8 +229,7 @@ def grade_batch(lab: str, submissions: Path, out: Path, *, workers: int | None =
     exports.write_autograded(ordered, autograded, lab, paths)
     exports.write_gradebook(ordered, gradebook or f"sqlite:///{out / 'gradebook.db'}",
                             REPO / "solutions" / lab / f"{lab}.ipynb",
-                            due=config.due_for(lab, ""), extensions=config.extensions.get(
-                                lab[:5], {}))
+                            due=due, extensions=config.extensions_for(lab))
     return ordered
 
 

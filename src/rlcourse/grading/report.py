@@ -114,8 +114,10 @@ def lab_summary(results: list[dict]) -> dict:
             "seconds": [float(r.get("seconds", 0.0)) for r in results]}
 
 
-def _plots(s: dict) -> list[tuple[str, str]]:
-    """(data URI, alt text) for each of a lab's figures."""
+def _plots(s: dict) -> dict[str, tuple[str, str]]:
+    """A lab's figures by name (``scores``, ``exercises``, ``mistakes``, ``time``), each as
+    (data URI, alt text); ``exercises`` and ``mistakes`` only where there is something to
+    plot."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -123,7 +125,7 @@ def _plots(s: dict) -> list[tuple[str, str]]:
     import numpy as np
     from matplotlib.ticker import MaxNLocator
 
-    figures = []
+    figures = {}
     scores, top = np.array(s["scores"], dtype=float), float(s["max_score"])
     fig, ax = plt.subplots(figsize=(6, 3))
     bins = np.linspace(0, max(top, 1.0), min(21, int(max(top, 1.0)) + 2))
@@ -134,9 +136,9 @@ def _plots(s: dict) -> list[tuple[str, str]]:
            title=f"{s['lab']}: scores of {s['n']} submissions")
     ax.legend()
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
-    figures.append((_png(fig), f"Histogram of the {s['n']} scores out of {top:g}; median "
+    figures["scores"] = (_png(fig), f"Histogram of the {s['n']} scores out of {top:g}; median "
                                 f"{np.median(scores):g}, lowest {scores.min():g}, highest "
-                                f"{scores.max():g}."))
+                                f"{scores.max():g}.")
 
     names = list(s["exercises"])
     if names:
@@ -152,7 +154,7 @@ def _plots(s: dict) -> list[tuple[str, str]]:
         ax.legend(loc="lower right")
         words = "; ".join(f"{s['exercises'][g]['title']}: {v:.0f}% visible, {h:.0f}% hidden"
                           for g, v, h in zip(names, visible, hidden, strict=True))
-        figures.append((_png(fig), f"Pass rate per exercise. {words}."))
+        figures["exercises"] = (_png(fig), f"Pass rate per exercise. {words}.")
 
     if s["mistakes"]:
         top_mistakes = s["mistakes"][:10]
@@ -163,15 +165,15 @@ def _plots(s: dict) -> list[tuple[str, str]]:
         ax.invert_yaxis()
         ax.set(xlabel="% of the class", title="most common named mistakes")
         words = "; ".join(f"{m}: {100 * c / s['n']:.0f}%" for m, c in top_mistakes)
-        figures.append((_png(fig), f"The most common mistakes. {words}."))
+        figures["mistakes"] = (_png(fig), f"The most common mistakes. {words}.")
 
     seconds = np.array(s["seconds"], dtype=float)
     fig, ax = plt.subplots(figsize=(6, 2.6))
     ax.hist(seconds, bins=min(20, max(1, len(seconds))), color="#546e7a", edgecolor="white")
     ax.set(xlabel="seconds to grade one submission", ylabel="submissions")
     ax.yaxis.set_major_locator(MaxNLocator(integer=True))
-    figures.append((_png(fig), f"Grading time per submission: median {np.median(seconds):.1f} s,"
-                                f" longest {seconds.max():.1f} s."))
+    figures["time"] = (_png(fig), f"Grading time per submission: median {np.median(seconds):.1f} s,"
+                                  f" longest {seconds.max():.1f} s.")
     return figures
 
 
@@ -213,11 +215,16 @@ def lab_page(results: list[dict]) -> str:
              f"{len([r for r in results if r.get('error')])} not graded, {len(s['late'])} "
              'late. <a href="index.html">All labs</a></p>']
     figures = _plots(s)
+
+    def image(name: str) -> str:
+        uri, alt = figures[name]
+        return f'<img src="{uri}" alt="{e(alt)}">'
+
     parts.append("<h2>Scores</h2>")
-    parts.append(f'<img src="{figures[0][0]}" alt="{e(figures[0][1])}">')
+    parts.append(image("scores"))
     parts.append("<h2>Exercises</h2>")
-    if len(figures) > 1 and s["exercises"]:
-        parts.append(f'<img src="{figures[1][0]}" alt="{e(figures[1][1])}">')
+    if "exercises" in figures:
+        parts.append(image("exercises"))
     parts.append(_table(
         ["exercise", "graded cell", "points", "full marks", "visible checks passed",
          "hidden checks passed too"],
@@ -230,9 +237,7 @@ def lab_page(results: list[dict]) -> str:
         parts.append(f"<p>{100 * count / n:.0f}% of the class ({count} of {n}) made "
                      f"<code>{e(first)}</code>. Each student counts once per mistake; "
                      "<code>/unnamed</code> is a failure no catalogued mistake explained.</p>")
-        mistake_figure = next((f for f in figures if f[1].startswith("The most common")), None)
-        if mistake_figure:
-            parts.append(f'<img src="{mistake_figure[0]}" alt="{e(mistake_figure[1])}">')
+        parts.append(image("mistakes"))
         parts.append(_table(["mistake", "students", "% of the class"],
                             [[m, c, f"{100 * c / n:.0f}%"] for m, c in s["mistakes"]],
                             numeric={1, 2}))
@@ -260,7 +265,7 @@ def lab_page(results: list[dict]) -> str:
     else:
         parts.append("<p>No submission was late (or the lab has no due date).</p>")
     parts.append("<h2>Time to grade</h2>")
-    parts.append(f'<img src="{figures[-1][0]}" alt="{e(figures[-1][1])}">')
+    parts.append(image("time"))
     return _page(f"{s['lab']}: class report", "\n".join(parts))
 
 

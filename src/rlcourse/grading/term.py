@@ -60,6 +60,10 @@ class CourseConfig:
             return None
         return due + dt.timedelta(hours=self.extensions.get(key, {}).get(student, 0.0))
 
+    def extensions_for(self, lab: str) -> dict[str, float]:
+        """Each student's extension on ``lab``, in hours."""
+        return self.extensions.get(_lab_key(lab), {})
+
     def describe(self) -> str:
         """The late policy in words, for feedback pages and logs."""
         grace = f" after {self.grace_minutes:g} minutes' grace" if self.grace_minutes else ""
