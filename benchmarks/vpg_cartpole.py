@@ -6,10 +6,11 @@ wall-clock time beside Stable-Baselines3 on the same budget and seeds, in the sa
 
 Run from the repository root::
 
-    .venv/bin/python benchmarks/vpg_cartpole.py            # 3 seeds x 3 algorithms x 300k steps
+    .venv/bin/python benchmarks/vpg_cartpole.py            # 5 seeds x 3 algorithms x 300k steps
     .venv/bin/python benchmarks/vpg_cartpole.py --quick    # smoke test: 1 seed, 20k steps
 
-For each seed, one after the other in this process, it trains
+For each seed, one after the other in this process, it trains (in an order that rotates from
+one seed to the next, so that each seed is one interleaved repetition)
 
 1. ``rlcourse.reference.lab03_policy_gradients.vpg`` with the lab's settings (one env,
    4000 steps per batch, one policy step per batch; ``progress=False``);
@@ -26,13 +27,15 @@ last one short; SB3 stops mid-episode) are not logged, by either. One rule is th
 every log: *steps to 475* is the count at the first episode end where the mean return of the
 last 10 finished episodes (``--window``) is >= 475.
 
-Per run it also reports the wall-clock time of training for the full budget
-(``time.perf_counter`` around building the model and training it; evaluation is outside), and
+Per run it also reports the time of training for the full budget, as CPU time
+(``time.process_time``, the work done, with one torch thread) and wall time
+(``time.perf_counter``) around building the model and training it (evaluation is outside);
+the per-seed ratios SB3 / ours, with their median, min and max over seeds; and
 the mean return of the final policy over 20 fresh episodes reset with seeds 10000..10019,
 actions *sampled* from the policy for all three (ours: ``policy.act``; SB3:
 ``model.predict(obs, deterministic=False)``). torch uses the same number of threads for every
-run (``--threads``, default 1). Timings are wall-clock and depend on the machine's load;
-compare them within one run. Results are recorded in ``benchmarks/vpg_cartpole.md``.
+run (``--threads``, default 1). Wall times depend on the machine's load; CPU times much less.
+Results are recorded in ``benchmarks/vpg_cartpole.md``.
 """
 
 from __future__ import annotations
@@ -144,11 +147,11 @@ def run_one(algo: str, seed: int, steps: int, threads: int, eval_episodes: int) 
     torch.set_num_threads(threads)
     log = EpisodeLog()
     extra = {}
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     if algo == "vpg":
         env = EpisodeRecorder(gym.make(ENV_ID), log)
         result = vpg(env, steps, steps_per_batch=4000, seed=seed, progress=False)
-        train_s = time.perf_counter() - start
+        train_s, train_cpu = time.perf_counter() - start, time.process_time() - cpu_start
         history = result.history
         first = [s for s, r in zip(history["steps"], history["mean_return"], strict=True)
                  if r >= THRESHOLD]
@@ -166,7 +169,7 @@ def run_one(algo: str, seed: int, steps: int, threads: int, eval_episodes: int) 
         else:
             model = A2C("MlpPolicy", venv, ent_coef=0.0, seed=seed, device="cpu", verbose=0)
         model.learn(total_timesteps=steps)
-        train_s = time.perf_counter() - start
+        train_s, train_cpu = time.perf_counter() - start, time.process_time() - cpu_start
         venv.close()
         torch.manual_seed(EVAL_SEED + seed)   # predict samples from torch's global generator
 
@@ -175,7 +178,7 @@ def run_one(algo: str, seed: int, steps: int, threads: int, eval_episodes: int) 
             return int(action)
 
     returns = evaluate(act, eval_episodes)
-    return {"algo": algo, "seed": seed, "log": log, "train_s": train_s,
+    return {"algo": algo, "seed": seed, "log": log, "train_s": train_s, "train_cpu": train_cpu,
             "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
             "eval_min": float(np.min(returns)), **extra}
 
@@ -213,7 +216,7 @@ def load() -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--steps", type=int, default=300_000, help="env steps per run")
     parser.add_argument("--window", type=int, default=10,
                         help="episodes in the running mean that must reach 475")
@@ -226,30 +229,34 @@ def main() -> None:
         args.seeds, args.steps = args.seeds[:1], 20_000
     algos = [a for a in ALGOS if a in args.algos]
 
-    print(machine_line(args.threads))
+    print(time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()) + ", " + machine_line(args.threads))
     print(f"{ENV_ID}, budget {args.steps} env steps, seeds {args.seeds}; steps to 475 = first "
           f"episode end where the mean of the last {args.window} finished episodes >= 475; "
           f"eval = {args.eval_episodes} episodes, seeds {EVAL_SEED}.., sampled actions")
     print(f"{load()} at the start", flush=True)
 
     results: dict[tuple[str, int], dict] = {}
-    for seed in args.seeds:
-        for algo in algos:
+    for i, seed in enumerate(args.seeds):
+        # Interleaved: the order of the algorithms rotates from one seed to the next, so that
+        # a burst of load on the shared machine does not always land on the same one.
+        for algo in algos[i % len(algos):] + algos[:i % len(algos)]:
             print(f"[seed {seed}] training {NAMES[algo]} ...", file=sys.stderr, flush=True)
             r = run_one(algo, seed, args.steps, args.threads, args.eval_episodes)
             results[algo, seed] = r
             print(f"[seed {seed}] {NAMES[algo]}: {r['train_s']:.1f} s", file=sys.stderr,
                   flush=True)
         print(f"\nseed {seed} ({load()})\n")
-        print("| algorithm | env steps | steps to 475 | train time | final eval (mean +- std, "
-              f"min) | last {args.window} training episodes | episodes (truncated at 500) |")
+        print("| algorithm | env steps | steps to 475 | train time, CPU (wall) | final eval "
+              f"(mean +- std, min) | last {args.window} training episodes | episodes "
+              "(truncated at 500) |")
         print("|---|---:|---:|---:|---:|---:|---:|")
         for algo in algos:
             r = results[algo, seed]
             log = r["log"]
             last = np.mean(log.returns[-args.window:]) if log.returns else float("nan")
             to475 = fmt_steps(steps_to_threshold(log, args.window))
-            print(f"| {NAMES[algo]} | {log.steps} | {to475} | {r['train_s']:.1f} s | "
+            print(f"| {NAMES[algo]} | {log.steps} | {to475} | {r['train_cpu']:.1f} s "
+                  f"({r['train_s']:.1f} s) | "
                   f"{r['eval_mean']:.1f} +- {r['eval_std']:.1f}, {r['eval_min']:.0f} | "
                   f"{last:.1f} | {len(log.returns)} ({sum(log.truncated)}) |")
         if "vpg" in algos:
@@ -260,28 +267,50 @@ def main() -> None:
             print("ratios SB3 / ours (below 1: SB3 needs less)")
             for algo in algos[1:]:
                 r = results[algo, seed]
-                print(f"{NAMES[algo]} / ours: time {r['train_s'] / ours['train_s']:.2f}x, "
+                print(f"{NAMES[algo]} / ours: CPU time {r['train_cpu'] / ours['train_cpu']:.2f}x "
+                      f"(wall {r['train_s'] / ours['train_s']:.2f}x), "
                       f"steps to 475 "
                       f"{fmt_ratio(steps_to_threshold(r['log'], args.window), ours_steps)}")
         print(flush=True)
 
     print(f"summary over seeds {args.seeds}: medians ({load()})\n")
-    print("| algorithm | median steps to 475 | reached | median train time | "
+    print("| algorithm | median steps to 475 | reached | median train time, CPU (wall) | "
           "median final eval | SB3 / ours, ratio of medians |")
     print("|---|---:|---:|---:|---:|---:|")
     med = {}
     for algo in algos:
         to475 = [steps_to_threshold(results[algo, s]["log"], args.window) for s in args.seeds]
-        times = [results[algo, s]["train_s"] for s in args.seeds]
+        times = [results[algo, s]["train_cpu"] for s in args.seeds]
+        walls = [results[algo, s]["train_s"] for s in args.seeds]
         evals = [results[algo, s]["eval_mean"] for s in args.seeds]
         med[algo] = (statistics.median(to475), statistics.median(times))
         reached = sum(not math.isinf(x) for x in to475)
         ratio = ""
         if "vpg" in algos and algo != "vpg":
             ratio = (f"steps to 475 {fmt_ratio(med[algo][0], med['vpg'][0])}, "
-                     f"time {med[algo][1] / med['vpg'][1]:.2f}x")
+                     f"CPU time {med[algo][1] / med['vpg'][1]:.2f}x")
         print(f"| {NAMES[algo]} | {fmt_steps(med[algo][0])} | {reached}/{len(args.seeds)} | "
-              f"{med[algo][1]:.1f} s | {statistics.median(evals):.1f} | {ratio} |")
+              f"{med[algo][1]:.1f} s ({statistics.median(walls):.1f} s) | "
+              f"{statistics.median(evals):.1f} | {ratio} |")
+    if "vpg" in algos and len(algos) > 1:
+        print("\nper-seed ratios SB3 / ours (each seed is one repetition; median, min, max):\n")
+        print("| algorithm | CPU time | wall time | steps to 475 |")
+        print("|---|---:|---:|---:|")
+        for algo in algos[1:]:
+            cells = []
+            for key in ("train_cpu", "train_s"):
+                r = [results[algo, s][key] / results["vpg", s][key] for s in args.seeds]
+                cells.append(f"{statistics.median(r):.2f}x, {min(r):.2f}x, {max(r):.2f}x")
+            pairs = [(steps_to_threshold(results[algo, s]["log"], args.window),
+                      steps_to_threshold(results["vpg", s]["log"], args.window))
+                     for s in args.seeds]
+            steps = [theirs / ours for theirs, ours in pairs]
+            finite = [theirs / ours for theirs, ours in pairs  # seeds where both reached 475
+                      if not math.isinf(theirs) and not math.isinf(ours)]
+            cells.append(f"{statistics.median(finite):.2f}x, {min(finite):.2f}x, "
+                         f"{max(finite):.2f}x ({len(finite)} of {len(steps)} seeds)"
+                         if finite else "n/a")
+            print(f"| {NAMES[algo]} | " + " | ".join(cells) + " |")
     if "vpg" in algos:
         ok = [not math.isinf(steps_to_threshold(results["vpg", s]["log"], args.window))
               and results["vpg", s]["train_s"] <= TIME_TARGET_S for s in args.seeds]

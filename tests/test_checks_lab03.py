@@ -78,7 +78,7 @@ def test_a_policy_that_never_terminates_is_refused_with_gamma_one():
     P[0, 0, 0] = 1.0
     P[1, 0, 1] = 1.0
     mdp = TabularMDP(P, np.ones_like(P), 1.0, np.array([False, True]), np.array([1.0, 0.0]))
-    with pytest.raises(ValueError, match="never reach a terminal state"):
+    with pytest.raises(ValueError, match="never reaches a terminal state at gamma = 1"):
         exact_policy_gradient(mdp, np.zeros((2, 1)))
 
 

@@ -35,7 +35,7 @@ from rlcourse.checks.lab05 import (
     run_value_iteration,
 )
 from rlcourse.checks.oracles import oracle_def
-from rlcourse.mdp import TabularMDP
+from rlcourse.mdp import TabularMDP, require_proper
 
 # ---------------------------------------------------------------------------------------------
 # Oracles: the answers (and each named mistake's answer) the visible checks ask for by name
@@ -70,6 +70,7 @@ def q_pi_by_pairs(mdp: TabularMDP, pi: np.ndarray) -> np.ndarray:
     same equation is solved for ``V^pi`` over states instead: LAPACK turns multithreaded above
     about 100 unknowns, which on a busy two-core machine costs a hundred times more.
     """
+    require_proper(mdp, pi)  # at gamma = 1 a never-ending policy has no values to compare
     n_states, n_actions = mdp.n_states, mdp.n_actions
     keep = (~mdp.terminal).astype(np.float64)
     r = np.einsum("sat,sat->sa", mdp.P, mdp.R)
@@ -248,10 +249,9 @@ def evaluate_exact_oracle(mdp: TabularMDP, pi):
         (eye - mdp.gamma * P_pi.T * keep[:, None], transposed),
         (eye - mdp.gamma * P_pi.T * keep, transposed),
     ]:
-        try:
-            v = np.linalg.solve(matrix, r_pi)
-        except np.linalg.LinAlgError:
+        if np.linalg.cond(matrix) > 1e12:  # singular or nearly: no prediction to compare
             continue
+        v = np.linalg.solve(matrix, r_pi)
         mistakes += [(look_ahead(mdp, v), message), (look_ahead(mdp, v, gamma=1.0), message)]
     return q_pi_by_pairs(mdp, pi), mistakes
 

@@ -27,10 +27,10 @@ import numpy as np
 
 from rlcourse.portable import Portable
 
-__all__ = ["ACTIONS", "TabularMDP", "as_policy", "as_values", "evaluate_policy",
-           "exact_policy_gradient", "make_gridworld", "one_hot", "optimal_q", "policy_values",
-           "run_episodes", "sample_episodes", "softmax_policy", "state_visitation", "tiny_mdp",
-           "uniform_policy"]
+__all__ = ["ACTIONS", "SparseMDP", "TabularMDP", "as_policy", "as_values", "evaluate_policy",
+           "exact_policy_gradient", "gridworld_path", "make_gridworld", "maze_layout", "one_hot",
+           "optimal_q", "policy_values", "require_proper", "run_episodes", "sample_episodes",
+           "softmax_policy", "state_visitation", "tiny_mdp", "uniform_policy"]
 
 
 def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
@@ -262,16 +262,80 @@ def _check_logits(mdp: TabularMDP, logits) -> np.ndarray:
     return logits
 
 
+def _never_ending(mdp, support) -> np.ndarray:
+    """The non-terminal states from which no path of ``support`` (a boolean or sparse
+    ``(S, S)`` matrix, ``support[s, s'] != 0`` where ``s'`` can follow ``s``) reaches a
+    terminal state: a search backwards from the terminal states, O(non-zeros)."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import breadth_first_order
+
+    n = mdp.n_states
+    support = sparse.coo_array(support)
+    keep = support.data != 0
+    frm, to = support.row[keep], support.col[keep]
+    live_edge = ~mdp.terminal[frm]
+    terminals = np.flatnonzero(mdp.terminal)
+    # Reversed edges s' -> s, plus a source node n pointing at every terminal state.
+    src = np.concatenate([to[live_edge], np.full(terminals.size, n)])
+    dst = np.concatenate([frm[live_edge], terminals])
+    graph = sparse.csr_array((np.ones(src.size, dtype=np.int8), (src, dst)), shape=(n + 1, n + 1))
+    reach = np.zeros(n + 1, dtype=bool)
+    reach[breadth_first_order(graph, n, directed=True, return_predecessors=False)] = True
+    return np.flatnonzero(~reach[:n] & ~mdp.terminal)
+
+
+def _improper_message(mdp, never: np.ndarray) -> str:
+    n_live = int((~mdp.terminal).sum())
+    singular = "singular" if mdp.gamma == 1.0 else "nearly singular"
+    return (f"the policy never reaches a terminal state at gamma = {mdp.gamma:g} from "
+            f"{never.size} of the {n_live} non-terminal states of {mdp.name} (state "
+            f"{int(never[0])} is one): its values there are infinite or undefined, and the "
+            f"linear system (I - gamma P_pi) V = r_pi is {singular}. Use gamma < 1 or a proper "
+            "policy, one under which every episode ends")
+
+
+def require_proper(mdp, pi) -> None:
+    """Refuse, at ``gamma = 1``, a policy under which some episode never ends.
+
+    Then ``V^pi`` is infinite or undefined somewhere, and the Bellman equation's linear system
+    is singular: ``np.linalg.solve`` may return garbage instead of raising, so call this
+    before solving. Does nothing when ``gamma < 1 - 1e-9``, where the system is solvable and
+    well enough conditioned (its condition number is at most ``(1 + gamma) / (1 - gamma)``);
+    closer to 1, a never-ending policy's values are finite but too large to solve for.
+
+    Args:
+        mdp: a :class:`TabularMDP` or :class:`SparseMDP`.
+        pi: ``(n_states, n_actions)`` action probabilities, or ``(n_states,)`` actions.
+
+    Raises:
+        ValueError: naming how many states never reach a terminal state, and one of them.
+    """
+    if mdp.gamma < 1.0 - 1e-9:
+        return
+    if isinstance(mdp, SparseMDP):
+        support = mdp.policy_matrix(pi)
+    else:
+        pi = np.asarray(pi)
+        if pi.shape == (mdp.n_states,) and np.issubdtype(pi.dtype, np.integer):
+            pi = np.eye(mdp.n_actions)[pi]
+        support = np.einsum("sa,sat->st", np.asarray(pi, dtype=np.float64) > 0, mdp.P > 0)
+    never = _never_ending(mdp, support)
+    if never.size:
+        raise ValueError(_improper_message(mdp, never))
+
+
 def _transient_system(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``I - gamma P_pi`` on the non-terminal states, and their indices."""
+    require_proper(mdp, pi)
     live = np.flatnonzero(~mdp.terminal)
     p_pi = np.einsum("sa,sat->st", pi, mdp.P)[np.ix_(live, live)]
     system = np.eye(len(live)) - mdp.gamma * p_pi
     if np.linalg.cond(system) > 1e12:
         raise ValueError(
-            f"the policy's values are infinite on {mdp.name}: with gamma = {mdp.gamma} some "
-            "episodes never reach a terminal state. Use gamma < 1, or a policy and MDP in "
-            "which every episode terminates")
+            f"the linear system for the policy's values on {mdp.name} is ill-conditioned "
+            f"(condition number above 1e12 at gamma = {mdp.gamma}): some episodes almost never "
+            "reach a terminal state, so the values are huge and a solve would not be accurate. "
+            "Use a smaller gamma, or a policy under which every episode ends")
     return system, live
 
 
@@ -292,7 +356,11 @@ def evaluate_policy(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.nda
     Raises:
         ValueError: where the values are infinite (with ``gamma = 1``, a policy under which
             some episodes never end).
+
+    A :class:`SparseMDP` is evaluated by its sparse solve, :meth:`SparseMDP.evaluate`.
     """
+    if isinstance(mdp, SparseMDP):
+        return mdp.evaluate(pi)
     pi = np.asarray(pi)
     if pi.shape == (mdp.n_states,) and np.issubdtype(pi.dtype, np.integer):
         pi = np.eye(mdp.n_actions)[pi]
@@ -310,7 +378,10 @@ def evaluate_policy(mdp: TabularMDP, pi: np.ndarray) -> tuple[np.ndarray, np.nda
 
 def optimal_q(mdp: TabularMDP, tol: float = 1e-12, max_iterations: int = 100_000) -> np.ndarray:
     """``Q*`` ``(n_states, n_actions)``: value iteration ``Q <- r + gamma P max Q`` from 0,
-    until no entry moves by ``tol``. Lab 05 builds it; checks and lectures use this one."""
+    until no entry moves by ``tol``. Lab 05 builds it; checks and lectures use this one.
+    A :class:`SparseMDP` runs its own sparse :meth:`SparseMDP.value_iteration`."""
+    if isinstance(mdp, SparseMDP):
+        return mdp.value_iteration(tol, max_iterations)[0]
     reward = mdp.expected_reward()
     q = np.zeros((mdp.n_states, mdp.n_actions))
     for _ in range(max_iterations):
@@ -505,6 +576,43 @@ def as_policy(pi, n_states: int, n_actions: int) -> np.ndarray:
 
 
 ACTIONS = ("LEFT", "DOWN", "RIGHT", "UP")  # FrozenLake's numbering, used by the gridworld too
+def _grid_transitions(desc: np.ndarray, slip: float) -> tuple[np.ndarray, ...]:
+    """Every outcome of every move on a grid of letters, vectorized over the cells.
+
+    Returns ``(s, a, s_next, prob)``, flat arrays with three entries per ``(s, a)`` (straight on,
+    and the two perpendicular slips); duplicates of one ``(s, a, s')`` are to be summed.
+    """
+    if not 0.0 <= float(slip) <= 1.0:
+        raise ValueError(f"slip must lie in [0, 1], got {slip}")
+    n_rows, n_cols = desc.shape
+    rows, cols = np.divmod(np.arange(n_rows * n_cols), n_cols)
+    d_row, d_col = np.array([0, 1, 0, -1]), np.array([-1, 0, 1, 0])  # LEFT, DOWN, RIGHT, UP
+    s_out, a_out, next_out, prob_out = [], [], [], []
+    for a in range(4):
+        for direction, prob in ((a, 1.0 - slip), ((a + 1) % 4, slip / 2), ((a + 3) % 4, slip / 2)):
+            r2, c2 = rows + d_row[direction], cols + d_col[direction]
+            inside = (0 <= r2) & (r2 < n_rows) & (0 <= c2) & (c2 < n_cols)
+            r2, c2 = np.where(inside, r2, rows), np.where(inside, c2, cols)
+            blocked = desc[r2, c2] == "#"  # a move into a wall or off the grid stays put
+            r2, c2 = np.where(blocked, rows, r2), np.where(blocked, cols, c2)
+            s_out.append(rows * n_cols + cols)
+            a_out.append(np.full(rows.shape, a))
+            next_out.append(r2 * n_cols + c2)
+            prob_out.append(np.full(rows.shape, prob))
+    return tuple(np.concatenate(x) for x in (s_out, a_out, next_out, prob_out))
+
+
+def _grid_desc(layout) -> np.ndarray:
+    desc = np.array([list(row) for row in layout]) if not isinstance(layout, np.ndarray) \
+        else np.asarray(layout, dtype=str)
+    if desc.ndim != 2 or desc.size == 0:
+        raise ValueError("layout must be a non-empty list of equal-length strings (one per row) "
+                         f"or a 2-D array of letters, got shape {desc.shape}")
+    if not (desc == "S").any():
+        raise ValueError("layout has no start cell 'S'")
+    return desc
+
+
 def make_gridworld(layout, slip: float = 0.2, step_reward: float = -0.04,
                    exit_rewards=None, gamma: float = 0.99) -> TabularMDP:
     """A gridworld MDP from a picture: one string per row, one letter per cell.
@@ -516,29 +624,22 @@ def make_gridworld(layout, slip: float = 0.2, step_reward: float = -0.04,
     the grid stays put. Every step costs ``step_reward``. Walls are kept as states, marked
     terminal so that they hold value 0; nothing ever moves into them.
 
+    :meth:`SparseMDP.gridworld` builds the same MDP sparsely, for grids of a million cells.
+
     Returns:
         A :class:`TabularMDP` with ``n_states = n_rows * n_cols`` and 4 actions (LEFT, DOWN,
         RIGHT, UP), starting at ``S``.
     """
     exit_rewards = {"G": 1.0, "P": -1.0} if exit_rewards is None else dict(exit_rewards)
-    desc = np.array([list(row) for row in layout])
+    desc = _grid_desc(layout)
     n_rows, n_cols = desc.shape
     n_states = n_rows * n_cols
-    moves = [(0, -1), (1, 0), (0, 1), (-1, 0)]  # (d_row, d_col) of LEFT, DOWN, RIGHT, UP
+    s, a, s_next, prob = _grid_transitions(desc, slip)
     P = np.zeros((n_states, 4, n_states))
-    R = np.zeros((n_states, 4, n_states))
-    for row in range(n_rows):
-        for col in range(n_cols):
-            s = row * n_cols + col
-            for a in range(4):
-                outcomes = ((a, 1 - slip), ((a + 1) % 4, slip / 2), ((a + 3) % 4, slip / 2))
-                for direction, prob in outcomes:
-                    r2, c2 = row + moves[direction][0], col + moves[direction][1]
-                    if not (0 <= r2 < n_rows and 0 <= c2 < n_cols) or desc[r2, c2] == "#":
-                        r2, c2 = row, col
-                    s2 = r2 * n_cols + c2
-                    P[s, a, s2] += prob
-                    R[s, a, s2] = step_reward + exit_rewards.get(desc[r2, c2], 0.0)
+    np.add.at(P, (s, a, s_next), prob)
+    arrival = step_reward + np.vectorize(lambda c: exit_rewards.get(c, 0.0), otypes=[float])(
+        desc.ravel())
+    R = np.where(P > 0, arrival, 0.0)  # the reward depends on the cell reached
     terminal = np.isin(desc, ["#", *exit_rewards]).ravel()
     initial = (desc == "S").ravel().astype(np.float64)
     return TabularMDP(P, R, gamma, terminal, initial / initial.sum(),
@@ -579,3 +680,400 @@ def run_episodes(mdp: TabularMDP, pi: np.ndarray, n_episodes: int, max_steps: in
         states[idx] = s_next
         running[idx] = ~mdp.terminal[s_next]
     return returns, lengths
+
+
+# --------------------------------------------------------------------------------------------
+# Sparse MDPs: the same model in O(non-zeros) memory, for hundreds of thousands of states.
+# A dense P holds S * A * S numbers; a gridworld's (s, a) reaches 3 of them.
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class SparseMDP:
+    """A finite MDP stored sparsely: one CSR matrix of transitions and expected rewards.
+
+    ``P[s * n_actions + a, s']`` is :class:`TabularMDP`'s ``P[s, a, s']`` with the first two
+    axes merged, stored as a ``scipy.sparse.csr_array``; ``reward[s, a]`` is the expected
+    reward ``r(s, a) = sum_s' P[s, a, s'] R[s, a, s']``, all that values and backups need.
+    Memory is O(non-zeros): a 100 000-state gridworld takes about 20 MB, where the dense arrays
+    would take 640 GB. Terminal states absorb with zero reward, as in :class:`TabularMDP`.
+
+    Args:
+        P: ``(n_states * n_actions, n_states)`` transition probabilities, any scipy sparse
+            matrix or array (converted to CSR), each row a distribution.
+        reward: ``(n_states, n_actions)`` expected rewards.
+        gamma: discount factor in ``[0, 1]``.
+        terminal: ``(n_states,)`` bool.
+        initial: ``(n_states,)`` start distribution; uniform over non-terminal states if omitted.
+        name: a label for plots and messages.
+
+    Raises:
+        ValueError: if shapes disagree, a row of ``P`` is not a distribution, or ``gamma`` is
+            outside ``[0, 1]``.
+    """
+
+    P: object
+    reward: np.ndarray
+    gamma: float
+    terminal: np.ndarray
+    initial: np.ndarray = field(default=None)  # type: ignore[assignment]
+    name: str = "sparse mdp"
+
+    def __post_init__(self) -> None:
+        from scipy import sparse
+
+        if not sparse.issparse(self.P):
+            raise TypeError(f"P must be a scipy sparse matrix of shape (n_states * n_actions, "
+                            f"n_states), got {type(self.P).__name__}; TabularMDP takes dense "
+                            "arrays, and SparseMDP.from_tabular converts one")
+        reward = _as_float_array("reward", self.reward, 2)
+        n_states, n_actions = reward.shape
+        P = sparse.csr_array(self.P, dtype=np.float64)
+        if P.shape != (n_states * n_actions, n_states):
+            raise ValueError(f"P must have shape (n_states * n_actions, n_states) = "
+                             f"({n_states * n_actions}, {n_states}) for reward of shape "
+                             f"{reward.shape}, got {P.shape}")
+        terminal = np.asarray(self.terminal, dtype=bool)
+        if terminal.shape != (n_states,):
+            raise ValueError(f"terminal must have shape ({n_states},), got {terminal.shape}")
+        if not 0.0 <= float(self.gamma) <= 1.0:
+            raise ValueError(f"gamma must lie in [0, 1], got {self.gamma}")
+        P.sum_duplicates()
+        sums = np.asarray(P.sum(axis=1)).ravel()
+        if (P.data < 0).any() or not np.allclose(sums, 1.0, atol=1e-8):
+            bad = np.flatnonzero(~np.isclose(sums, 1.0, atol=1e-8))
+            row = int(bad[0]) if bad.size else int(np.flatnonzero(
+                np.add.reduceat(P.data < 0, P.indptr[:-1]) if P.nnz else [0])[0])
+            raise ValueError("every row of P must be a probability distribution over s' (first "
+                             f"bad row: P[{row}], that is s = {row // n_actions}, "
+                             f"a = {row % n_actions}, summing to {sums[row]:.6g})")
+        if terminal.any():  # terminal states absorb: their rows point back to themselves
+            pairs = np.repeat(terminal, n_actions)
+            loops = sparse.csr_array(
+                (np.ones(int(pairs.sum())), (np.flatnonzero(pairs),
+                                             np.repeat(np.flatnonzero(terminal), n_actions))),
+                shape=P.shape)
+            P = sparse.csr_array(sparse.diags_array((~pairs).astype(np.float64)) @ P) + loops
+            reward = np.where(terminal[:, None], 0.0, reward)
+        P.eliminate_zeros()
+        P.sort_indices()
+        if self.initial is None:
+            initial = (~terminal).astype(np.float64)
+            initial = initial / initial.sum() if initial.sum() > 0 else \
+                np.full(n_states, 1 / n_states)
+        else:
+            initial = _as_float_array("initial", self.initial, 1)
+            if initial.shape != (n_states,) or not np.isclose(initial.sum(), 1.0):
+                raise ValueError(f"initial must be a distribution of shape ({n_states},), got "
+                                 f"shape {initial.shape} summing to {initial.sum():.4g}")
+        for array in (P.data, P.indices, P.indptr, reward, terminal, initial):
+            array.setflags(write=False)
+        for name, value in (("P", P), ("reward", reward), ("terminal", terminal),
+                            ("initial", initial)):
+            object.__setattr__(self, name, value)
+        object.__setattr__(self, "gamma", float(self.gamma))
+
+    # ---- shape and size --------------------------------------------------------------------
+
+    @property
+    def n_states(self) -> int:
+        """Number of states ``|S|``."""
+        return self.reward.shape[0]
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions ``|A|``."""
+        return self.reward.shape[1]
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the model's arrays (the CSR matrix, rewards, terminal flags, mu)."""
+        return int(self.P.data.nbytes + self.P.indices.nbytes + self.P.indptr.nbytes
+                   + self.reward.nbytes + self.terminal.nbytes + self.initial.nbytes)
+
+    def expected_reward(self) -> np.ndarray:
+        """``r[s, a]``, shape ``(n_states, n_actions)``, as :meth:`TabularMDP.expected_reward`."""
+        return self.reward
+
+    def with_gamma(self, gamma: float) -> SparseMDP:
+        """The same MDP with another discount."""
+        return SparseMDP(self.P, self.reward, gamma, self.terminal, self.initial, self.name)
+
+    # ---- building ----------------------------------------------------------------------------
+
+    @classmethod
+    def from_transitions(cls, n_states: int, n_actions: int, s, a, s_next, prob, reward,
+                         gamma: float, terminal, initial=None, name: str = "sparse mdp"
+                         ) -> SparseMDP:
+        """Build from flat lists of outcomes: ``P[s, a, s_next] += prob``, with ``reward`` the
+        reward of that outcome. Duplicates are summed, as in gymnasium's transition lists."""
+        from scipy import sparse
+
+        s, a, s_next = (np.asarray(x, dtype=np.int64) for x in (s, a, s_next))
+        prob, reward = np.asarray(prob, dtype=np.float64), np.asarray(reward, dtype=np.float64)
+        rows = s * n_actions + a
+        P = sparse.csr_array((prob, (rows, s_next)), shape=(n_states * n_actions, n_states))
+        r = np.bincount(rows, weights=prob * reward, minlength=n_states * n_actions)
+        return cls(P, r.reshape(n_states, n_actions), gamma, terminal, initial, name)
+
+    @classmethod
+    def from_gym(cls, env: object, gamma: float = 0.99) -> SparseMDP:
+        """Read a gymnasium toy-text env's model ``env.unwrapped.P`` straight into sparse form,
+        with no dense array on the way; terminal states and mu as in
+        :meth:`TabularMDP.from_gym`."""
+        import gymnasium as gym
+
+        base = getattr(env, "unwrapped", env)
+        model = getattr(base, "P", None)
+        obs_space, act_space = getattr(env, "observation_space", None), getattr(
+            env, "action_space", None)
+        if not isinstance(model, dict) or not isinstance(obs_space, gym.spaces.Discrete) \
+                or not isinstance(act_space, gym.spaces.Discrete):
+            raise TypeError("env must expose a tabular model env.unwrapped.P and Discrete spaces "
+                            f"(FrozenLake, CliffWalking, Taxi do), got {type(base).__name__}")
+        n_states, n_actions = int(obs_space.n), int(act_space.n)
+        outcomes = [(s, a, prob, s2, reward, done) for s in range(n_states)
+                    for a in range(n_actions) for prob, s2, reward, done in model[s][a]]
+        s, a, prob, s2, reward, done = (np.array(x) for x in zip(*outcomes, strict=True))
+        seen = prob > 0
+        into_terminal = np.bincount(s2[seen & done.astype(bool)], minlength=n_states) > 0
+        into_other = np.bincount(s2[seen & ~done.astype(bool)], minlength=n_states) > 0
+        initial = getattr(base, "initial_state_distrib", None)
+        if initial is not None:
+            initial = np.asarray(initial, dtype=np.float64) / np.sum(initial)
+        spec = getattr(env, "spec", None)
+        return cls.from_transitions(n_states, n_actions, s, a, s2, prob, reward, gamma,
+                                    into_terminal & ~into_other, initial,
+                                    spec.id if spec is not None else type(base).__name__)
+
+    @classmethod
+    def from_tabular(cls, mdp: TabularMDP) -> SparseMDP:
+        """The sparse form of a dense :class:`TabularMDP` (same values, same backups)."""
+        from scipy import sparse
+
+        P = sparse.csr_array(mdp.P.reshape(mdp.n_states * mdp.n_actions, mdp.n_states))
+        return cls(P, mdp.expected_reward(), mdp.gamma, mdp.terminal, mdp.initial, mdp.name)
+
+    def to_tabular(self) -> TabularMDP:
+        """The dense :class:`TabularMDP`, for small MDPs and the lab's dense exercises.
+
+        Only expected rewards are stored, so ``R[s, a, s']`` comes back as ``r(s, a)`` for
+        every ``s'``: the same values and backups, not the same per-outcome rewards.
+
+        Raises:
+            MemoryError: above 20 000 000 entries (160 MB per dense array).
+        """
+        size = self.n_states * self.n_actions * self.n_states
+        if size > 20_000_000:
+            raise MemoryError(f"{self.name} as dense arrays would hold {size:,} entries per "
+                              "array; keep it sparse")
+        P = self.P.toarray().reshape(self.n_states, self.n_actions, self.n_states)
+        R = np.broadcast_to(self.reward[:, :, None], P.shape)
+        return TabularMDP(P, R, self.gamma, self.terminal, self.initial, self.name)
+
+    @classmethod
+    def gridworld(cls, layout, slip: float = 0.2, step_reward: float = -0.04,
+                  exit_rewards=None, gamma: float = 0.99) -> SparseMDP:
+        """:func:`make_gridworld`'s MDP, built sparsely: same letters, moves and rewards."""
+        exit_rewards = {"G": 1.0, "P": -1.0} if exit_rewards is None else dict(exit_rewards)
+        desc = _grid_desc(layout)
+        n_rows, n_cols = desc.shape
+        s, a, s_next, prob = _grid_transitions(desc, slip)
+        arrival = np.full(desc.shape, float(step_reward))
+        for letter, value in exit_rewards.items():
+            arrival[desc == letter] += value
+        terminal = np.isin(desc, ["#", *exit_rewards]).ravel()
+        initial = (desc == "S").ravel().astype(np.float64)
+        return cls.from_transitions(desc.size, 4, s, a, s_next, prob, arrival.ravel()[s_next],
+                                    gamma, terminal, initial / initial.sum(),
+                                    f"gridworld {n_rows}x{n_cols}")
+
+    # ---- backups, evaluation, value and policy iteration ------------------------------------
+
+    def _policy_table(self, pi) -> np.ndarray:
+        pi = np.asarray(pi)
+        if pi.shape == (self.n_states,) and np.issubdtype(pi.dtype, np.integer):
+            if pi.min(initial=0) < 0 or pi.max(initial=0) >= self.n_actions:
+                raise ValueError(f"actions must lie in [0, {self.n_actions}), got "
+                                 f"{pi.min()}..{pi.max()}")
+            return one_hot(pi, self.n_actions)
+        return as_policy(pi, self.n_states, self.n_actions)
+
+    def policy_matrix(self, pi):
+        """``P_pi[s, s'] = sum_a pi(a|s) P[s, a, s']`` as a sparse ``(n_states, n_states)``
+        matrix; ``pi`` is ``(n_states, n_actions)`` probabilities or ``(n_states,)`` actions."""
+        from scipy import sparse
+
+        table = self._policy_table(pi)
+        S, A = self.n_states, self.n_actions
+        weights = sparse.csr_array((table.ravel(), (np.repeat(np.arange(S), A),
+                                                    np.arange(S * A))), shape=(S, S * A))
+        weights.eliminate_zeros()
+        return sparse.csr_array(weights @ self.P)
+
+    def q_from_v(self, v: np.ndarray) -> np.ndarray:
+        """``Q(s, a) = r(s, a) + gamma sum_s' P[s, a, s'] V(s')``, terminal ``s'`` worth 0."""
+        v = as_values("v", v, (self.n_states,))
+        return self.reward + self.gamma * (self.P @ np.where(self.terminal, 0.0, v)).reshape(
+            self.n_states, self.n_actions)
+
+    def backup(self, q: np.ndarray, pi=None) -> np.ndarray:
+        """One synchronous backup of a ``(n_states, n_actions)`` table: ``B Q`` (the max over
+        the next actions), or ``B^pi Q`` when a policy ``pi`` is given."""
+        q = as_values("q", q, (self.n_states, self.n_actions))
+        v = q.max(axis=1) if pi is None else (self._policy_table(pi) * q).sum(axis=1)
+        return self.q_from_v(v)
+
+    def evaluate(self, pi) -> tuple[np.ndarray, np.ndarray]:
+        """Exact ``(V^pi, Q^pi)`` by one sparse linear solve over the non-terminal states.
+
+        Raises:
+            ValueError: at ``gamma = 1`` for a policy under which some episode never ends
+                (:func:`require_proper`), or if the solve's residual shows it failed.
+        """
+        from scipy import sparse
+        from scipy.sparse.linalg import spsolve
+
+        table = self._policy_table(pi)
+        require_proper(self, table)
+        live = np.flatnonzero(~self.terminal)
+        p_pi = self.policy_matrix(table)[live][:, live]
+        system = sparse.csc_array(sparse.eye_array(live.size) - self.gamma * p_pi)
+        r_pi = (table * self.reward).sum(axis=1)[live]
+        v = np.zeros(self.n_states)
+        with np.errstate(all="ignore"):
+            v[live] = spsolve(system, r_pi)
+        residual = np.abs(system @ v[live] - r_pi).max(initial=0.0)
+        if not np.isfinite(v).all() or residual > 1e-8 * (1 + np.abs(r_pi).max(initial=0.0)):
+            raise ValueError(f"the sparse solve for V^pi on {self.name} failed (residual "
+                             f"{residual:.2g} at gamma = {self.gamma}): the system is singular "
+                             "or ill-conditioned. Use a smaller gamma, or a policy under which "
+                             "every episode ends")
+        return v, self.q_from_v(v)
+
+    def value_iteration(self, tol: float = 1e-10, max_iterations: int = 100_000
+                        ) -> tuple[np.ndarray, np.ndarray]:
+        """``Q <- B Q`` from 0 until a backup moves no entry by ``tol`` (lab 05's rule).
+
+        Each backup is one sparse matrix-vector product, O(non-zeros).
+
+        Returns:
+            ``(q, history)``: ``(n_states, n_actions)`` the last iterate, and the max-norm
+            change of every backup, in order.
+        """
+        from scipy import sparse
+
+        S, A = self.n_states, self.n_actions
+        # Rows reordered action-major, (a, s), so the max over actions runs along long rows;
+        # terminal columns zeroed once, so a terminal s' adds nothing.
+        order = (np.arange(S)[None, :] * A + np.arange(A)[:, None]).ravel()
+        discounted = sparse.csr_array(self.gamma * self.P[order] @ sparse.diags_array(
+            (~self.terminal).astype(np.float64)))
+        r = self.reward.T.ravel()
+        q = np.zeros(S * A)
+        history = []
+        for _ in range(int(max_iterations)):
+            q_next = r + discounted @ q.reshape(A, S).max(axis=0)
+            change = float(np.abs(q_next - q).max())
+            history.append(change)
+            q = q_next
+            if change < tol:
+                break
+        return q.reshape(A, S).T.copy(), np.array(history)
+
+    def policy_iteration(self, pi=None, max_iterations: int = 1000
+                         ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Exact policy iteration: sparse evaluation, greedy improvement (lowest index among
+        ties within 1e-9), until the policy is stable.
+
+        Args:
+            pi: ``(n_states,)`` starting actions; the greedy policy of ``r(s, a)`` if None. At
+                ``gamma = 1`` it must be proper, or evaluation raises.
+            max_iterations: the most evaluations to run.
+
+        Returns:
+            ``(actions, q, n_evaluations)``.
+        """
+        actions = self.reward.argmax(axis=1) if pi is None else np.asarray(pi, dtype=np.int64)
+        for n in range(1, int(max_iterations) + 1):
+            q = self.evaluate(actions)[1]
+            best = q.max(axis=1, keepdims=True)
+            improved = np.argmax(q >= best - 1e-9, axis=1)
+            keep = q[np.arange(self.n_states), actions] >= best[:, 0] - 1e-9
+            improved = np.where(keep, actions, improved)  # change only where strictly better
+            if np.array_equal(improved, actions):
+                return actions, q, n
+            actions = improved
+        return actions, q, int(max_iterations)
+
+
+def maze_layout(n_rows: int, n_cols: int, seed: int = 0, loops: float = 0.1) -> np.ndarray:
+    """A random maze as a grid of letters for :meth:`SparseMDP.gridworld`.
+
+    A depth-first carve over ``n_rows x n_cols`` rooms gives a perfect maze (one path between
+    any two rooms); then a fraction ``loops`` of the remaining inner walls is knocked down, so
+    that there are shortcuts. ``S`` is the top-left room, ``G`` the bottom-right.
+
+    Returns:
+        ``(2 n_rows + 1, 2 n_cols + 1)`` array of ``'#'``, ``'.'``, ``'S'``, ``'G'``.
+    """
+    if n_rows < 1 or n_cols < 1:
+        raise ValueError(f"a maze needs at least one room, got {n_rows} x {n_cols}")
+    rng = np.random.default_rng(seed)
+    grid = np.full((2 * n_rows + 1, 2 * n_cols + 1), "#")
+    grid[1::2, 1::2] = "."
+    seen = np.zeros((n_rows, n_cols), dtype=bool)
+    stack = [(0, 0)]
+    seen[0, 0] = True
+    steps = ((0, 1), (1, 0), (0, -1), (-1, 0))
+    while stack:
+        r, c = stack[-1]
+        options = [(r + dr, c + dc) for dr, dc in steps if 0 <= r + dr < n_rows
+                   and 0 <= c + dc < n_cols and not seen[r + dr, c + dc]]
+        if not options:
+            stack.pop()
+            continue
+        r2, c2 = options[rng.integers(len(options))]
+        grid[r + r2 + 1, c + c2 + 1] = "."  # the wall between the two rooms
+        seen[r2, c2] = True
+        stack.append((r2, c2))
+    inner = np.zeros(grid.shape, dtype=bool)  # walls between two rooms, still standing
+    inner[1:-1:2, 2:-1:2] = True
+    inner[2:-1:2, 1:-1:2] = True
+    walls = np.argwhere(inner & (grid == "#"))
+    knock = walls[rng.random(len(walls)) < loops]
+    grid[knock[:, 0], knock[:, 1]] = "."
+    grid[1, 1], grid[-2, -2] = "S", "G"
+    return grid
+
+
+def gridworld_path(layout, actions, max_steps: int | None = None) -> list[tuple[int, int]]:
+    """The cells a gridworld policy *intends* to visit from ``S``: each state's action taken
+    without slipping, until an exit letter, a wall bump, a revisited cell or ``max_steps``.
+
+    Args:
+        layout: the gridworld's letters (as for :func:`make_gridworld`).
+        actions: ``(n_rows * n_cols,)`` an action per state (0 LEFT, 1 DOWN, 2 RIGHT, 3 UP).
+        max_steps: the most moves to follow; the number of cells if None.
+
+    Returns:
+        ``[(row, col), ...]`` from the start cell to where the path stops.
+    """
+    desc = _grid_desc(layout)
+    actions = np.asarray(actions).ravel()
+    n_rows, n_cols = desc.shape
+    if actions.shape != (desc.size,):
+        raise ValueError(f"actions must have one entry per cell ({desc.size}), got {actions.shape}")
+    moves = ((0, -1), (1, 0), (0, 1), (-1, 0))
+    row, col = (int(x[0]) for x in np.nonzero(desc == "S"))
+    path, seen = [(row, col)], {(row, col)}
+    for _ in range(desc.size if max_steps is None else int(max_steps)):
+        if desc[row, col] not in ".S":
+            break
+        d_row, d_col = moves[int(actions[row * n_cols + col])]
+        r2, c2 = row + d_row, col + d_col
+        if not (0 <= r2 < n_rows and 0 <= c2 < n_cols) or desc[r2, c2] == "#" or (r2, c2) in seen:
+            break
+        row, col = r2, c2
+        path.append((row, col))
+        seen.add((row, col))
+    return path

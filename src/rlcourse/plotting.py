@@ -1,5 +1,6 @@
 """The course's plots: learning curves with the x-axis in environment steps, value maps of a
-gridworld with the greedy action in each cell, and the helpers the lectures and labs share to
+gridworld with the greedy action in each cell (or, for mazes of 10^5 cells, a heatmap with
+the greedy path drawn on it), and the helpers the lectures and labs share to
 turn per-episode logs into curves (:func:`binned_returns`, :func:`fill_gaps`, :func:`steps_to`)
 and to draw a labelled grid of scores (:func:`heatmap`)."""
 
@@ -14,7 +15,7 @@ if TYPE_CHECKING:
     from rlcourse.mdp import TabularMDP
 
 __all__ = ["ARROWS", "binned_returns", "fill_gaps", "heatmap", "panels", "plot_learning_curve",
-           "plot_values", "steps_to"]
+           "plot_maze", "plot_values", "steps_to"]
 
 
 def panels(n: int = 1, width: float = 6.0, height: float = 3.8):
@@ -207,4 +208,42 @@ def plot_values(ax, mdp: TabularMDP, v: np.ndarray, pi: np.ndarray, desc, title:
     ax.set_xlabel("column")
     ax.set_ylabel("row")
     ax.set_title(title)
+    return image
+
+
+def plot_maze(ax, layout, values, path=None, title: str = "", label: str = "value",
+              cmap: str = "magma"):
+    """A large gridworld's values as one image: walls black, ``values`` in colour, and a path
+    (a list of ``(row, col)``, e.g. from :func:`rlcourse.mdp.gridworld_path`) drawn on top.
+
+    Args:
+        ax: a matplotlib Axes.
+        layout: ``(n_rows, n_cols)`` letters (``#`` walls), as for
+            :meth:`rlcourse.mdp.SparseMDP.gridworld`.
+        values: ``(n_rows * n_cols,)`` one number per cell; walls are not drawn.
+        path: cells to join with a line, or None.
+        title: the title; say what to see.
+        label: the colour bar's label.
+        cmap: a matplotlib colour map's name.
+
+    Returns:
+        The image, whose colour bar is already drawn.
+    """
+    layout = np.asarray(layout).astype(str)
+    grid = np.asarray(values, dtype=np.float64).reshape(layout.shape)
+    shown = np.ma.masked_array(grid, mask=layout == "#")
+    colours = __import__("matplotlib").colormaps[cmap].copy()
+    colours.set_bad("black")
+    image = ax.imshow(shown, cmap=colours, interpolation="nearest")
+    if path is not None and len(path):
+        rows, cols = np.asarray(path).T
+        ax.plot(cols, rows, color="#00e5ff", linewidth=1.2, label="greedy path")
+        ax.plot(cols[:1], rows[:1], "o", color="#00e5ff", markersize=5)
+        ax.legend(loc="upper right", fontsize=8, framealpha=0.8)
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.grid(False)
+    if title:
+        ax.set_title(title)
+    ax.figure.colorbar(image, ax=ax, shrink=0.8, label=label)
     return image

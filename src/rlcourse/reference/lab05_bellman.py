@@ -12,13 +12,15 @@ from rlcourse.mdp import TabularMDP
 
 
 # Helpers from the library (rlcourse.mdp, rlcourse.plotting): policies as tables (one_hot,
-# uniform_policy), argument checks (as_values, as_policy), a gridworld built from a picture
-# (make_gridworld), episodes sampled from the model (run_episodes), and value maps (plot_values).
+# uniform_policy), argument checks (as_values, as_policy, require_proper), a gridworld built
+# from a picture (make_gridworld), episodes sampled from the model (run_episodes), and value
+# maps (plot_values).
 from rlcourse.mdp import (
     as_policy,
     as_values,
     make_gridworld,
     one_hot,
+    require_proper,
     run_episodes,
     uniform_policy,
 )
@@ -132,6 +134,7 @@ def evaluate_exact(mdp: TabularMDP, pi: np.ndarray) -> np.ndarray:
         ``(n_states, n_actions)`` the action values ``Q^pi``, 0 at terminal states.
     """
     pi = as_policy(pi, mdp.n_states, mdp.n_actions)
+    require_proper(mdp, pi)  # at gamma = 1, refuse a policy under which an episode never ends
     keep = (~mdp.terminal).astype(np.float64)  # D = diag(1 - terminal)
     r_pi = (pi * mdp.expected_reward()).sum(axis=1)  # r_pi(s) = sum_a pi(a|s) r(s, a)
     P_pi = np.einsum("sa,sat->st", pi, mdp.P)  # P_pi[s, s'] = sum_a pi(a|s) P[s, a, s']
