@@ -3,7 +3,7 @@
 Run from the repository root::
 
     .venv/bin/python benchmarks/value_iteration.py            # the full run, about 3 minutes
-    .venv/bin/python benchmarks/value_iteration.py --quick    # mazes up to 10^4 states, 5 repeats
+    .venv/bin/python benchmarks/value_iteration.py --quick    # small mazes, 5 repetitions
 
 It prints, in one process, three tables (recorded in ``benchmarks/value_iteration.md``):
 
@@ -31,7 +31,9 @@ it). pymdptoolbox's solver objects are built once, outside the timing; each time
 its value vector and runs its backups. Its constructor is not timed because at gamma < 1 it
 runs ``_boundIter``, a Python loop over states that slices a column of every action's matrix
 (hours on a sparse 10^5-state maze): the sparse solvers are built with discount 1, which
-skips it, and given the real discount before running.
+skips it, and given the real discount before running. Its input check is skipped too, for
+sparse input only: it broadcasts an (S, 1) matrix of row sums against an (S,) vector into an
+S x S array (75 GB at 10^5 states) and fails; SparseMDP has already checked every row.
 """
 
 from __future__ import annotations
@@ -65,7 +67,7 @@ from rlcourse.reference.lab05_bellman import (  # noqa: E402
 TOL = 1e-10
 GAMMA = 0.99
 DENSE_LIMIT_BYTES = 2e9  # dense P and R above this are not built; the table says what they need
-LOOP_LIMIT_STATES = 10_000  # the Python loop takes seconds per solve beyond this
+LOOP_LIMIT_STATES = 20_000  # the Python loop takes seconds per solve beyond this
 HERE = Path(__file__).resolve().parent
 
 
@@ -108,9 +110,17 @@ def toolbox_solver(mdp: SparseMDP | TabularMDP, n_backups: int, sparse_input: bo
         P = [scipy.sparse.csr_matrix(thin.P[np.arange(S) * A + a]) for a in range(A)]
     else:
         P = np.ascontiguousarray(np.transpose(mdp.P, (1, 0, 2)))
-    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # its notes on discount = 1 and on sparse comparisons
-        solver = toolbox.ValueIteration(P, mdp.expected_reward(), 1.0, epsilon=TOL)
+    import mdptoolbox.util
+
+    check = mdptoolbox.util.check
+    if sparse_input:  # its input check broadcasts an (S, 1) matrix against (S,): S x S floats
+        mdptoolbox.util.check = lambda *_: None  # (75 GB at 10^5 states); SparseMDP checked P
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # its notes on discount = 1 and sparse comparisons
+            solver = toolbox.ValueIteration(P, mdp.expected_reward(), 1.0, epsilon=TOL)
+    finally:
+        mdptoolbox.util.check = check
     solver.discount = mdp.gamma
 
     def run():
@@ -228,23 +238,25 @@ def agreement_table(repeats: int) -> None:
         else:  # where actions tie exactly, either is optimal: compare the policies' values
             v_ours = evaluate_exact(mdp, one_hot(ours_policy, mdp.n_actions)).max(axis=1)
             v_theirs = evaluate_exact(mdp, one_hot(their_policy, mdp.n_actions)).max(axis=1)
-            same = "equal values (ties)" if np.allclose(v_ours, v_theirs, atol=1e-9) else "NO"
+            differ = np.flatnonzero(ours_policy != their_policy).tolist()
+            same = (f"equal values (ties in states {differ})"
+                    if np.allclose(v_ours, v_theirs, atol=1e-9) else f"NO (states {differ})")
         print(f"| {name} | {mdp.gamma:g} | {n} | {per_call(t['ours'])} | "
               f"{ratio_text(t['toolbox'], t['ours'])} | "
               f"{np.abs(q.max(axis=1) - np.asarray(exact.V)).max():.1e} | "
               f"{mdp.gamma * TOL / (1 - mdp.gamma):.1e} | {same} | {own.iter} iterations |")
 
 
-def scaling_row(target: int, repeats: int) -> tuple[int, dict]:
+def scaling_row(target: int, repeats: int, quick: bool = False) -> tuple[int, dict]:
     """Print one row of the scaling table, for a maze of about ``target`` states; return its
-    size and the CPU time per backup of each program that ran."""
+    size and the CPU time per backup of each program that ran (``quick``: 20 backups)."""
     rooms = max(1, round((np.sqrt(target) - 1) / 2))
     layout = maze_layout(rooms, rooms, seed=0, loops=0.1)
     thin = SparseMDP.gridworld(layout, gamma=GAMMA)
     S, A = thin.n_states, thin.n_actions
-    n = 200 if S <= 10_000 else (50 if S <= 100_000 else 10)
+    n = 20 if quick else 200 if S <= 20_000 else (50 if S <= 200_000 else 10)
     dense_bytes = 2 * 8 * S * A * S
-    dense = thin.to_tabular() if dense_bytes <= DENSE_LIMIT_BYTES else None
+    dense = thin.to_tabular(max_entries=S * A * S) if dense_bytes <= DENSE_LIMIT_BYTES else None
     programs = {"sparse": lambda: thin.value_iteration(tol=0.0, max_iterations=n),
                 "toolbox": toolbox_solver(thin, n, sparse_input=True)}
     if dense is not None:
@@ -281,7 +293,7 @@ def scaling_row(target: int, repeats: int) -> tuple[int, dict]:
     return S, cpu
 
 
-def scaling_table(sizes: list[int], repeats: int, plot: Path | None) -> None:
+def scaling_table(sizes: list[int], repeats: int, plot: Path | None, quick: bool = False) -> None:
     print(f"\n## Scaling: random mazes, 4 actions, slip 0.2, gamma = {GAMMA}; equal work per "
           f"solve; {repeats} interleaved repetitions\n")
     print("| states | non-zeros of P | model: dense P and R / sparse / pymdptoolbox | backups "
@@ -292,7 +304,7 @@ def scaling_table(sizes: list[int], repeats: int, plot: Path | None) -> None:
     print("|---:|---:|---|---:|---|---|---|---|---|---|")
     figure = {"states": [], "dense": [], "sparse": [], "toolbox": [], "loop": []}
     for target in sizes:
-        states, cpu = scaling_row(target, repeats)
+        states, cpu = scaling_row(target, repeats, quick)
         figure["states"].append(states)
         for key in ("dense", "sparse", "toolbox", "loop"):
             figure[key].append(cpu.get(key, np.nan))
@@ -322,7 +334,8 @@ def scaling_table(sizes: list[int], repeats: int, plot: Path | None) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true",
-                        help="mazes up to 10^4 states, 5 repetitions: the CI smoke run")
+                        help="mazes of 10^3 and 3 10^3 states, 20 backups, 5 repetitions: the "
+                             "CI smoke run")
     parser.add_argument("--repeats", type=int, default=None,
                         help="repetitions (default 9; 5 with --quick)")
     parser.add_argument("--plot", type=Path, default=HERE / "value_iteration_scaling.png",
@@ -331,14 +344,14 @@ def main() -> None:
     repeats = args.repeats or (5 if args.quick else 9)
     if repeats < 5:
         parser.error("at least 5 repetitions: a median of fewer ratios says little")
-    sizes = [1_000, 10_000] if args.quick else [1_000, 3_000, 10_000, 100_000, 1_000_000]
+    sizes = [1_000, 3_000] if args.quick else [1_000, 3_000, 10_000, 100_000, 1_000_000]
     import mdptoolbox
 
     print(machine_line(f"numpy {np.__version__}", f"scipy {scipy.__version__}",
                        f"pymdptoolbox {getattr(mdptoolbox, '__version__', '4.0b3')}"))
     frozen_lake_table(repeats)
     agreement_table(repeats)
-    scaling_table(sizes, repeats, args.plot)
+    scaling_table(sizes, repeats, args.plot, args.quick)
 
 
 if __name__ == "__main__":

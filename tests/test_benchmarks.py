@@ -30,7 +30,7 @@ def test_value_iteration_benchmark_quick_prints_interleaved_ratios_and_agreement
     assert "5 interleaved repetitions" in out
     # Every comparison is a median and a min of per-repetition CPU ratios, with wall beside.
     rows = [line for line in out.splitlines() if line.startswith("| ") and "x (min" in line]
-    assert len(rows) >= 3 + 6 + 2, out
+    assert len(rows) >= 3 + 6 + 2, out  # FrozenLake's 3, the 6 MDPs against pymdptoolbox, 2 mazes
     assert all("; wall " in row for row in rows)
     # The four FrozenLake solvers agree to round-off, and the dense and sparse policies match.
     agreement = re.search(r"loop max \|dQ\| = (\S+), sparse max \|dQ\| = (\S+), pymdptoolbox "
@@ -38,8 +38,8 @@ def test_value_iteration_benchmark_quick_prints_interleaved_ratios_and_agreement
                           out)
     assert agreement, out
     assert all(float(x.rstrip(",")) < 1e-12 for x in agreement.groups())
-    assert "| NO |" not in out  # every policy matches pymdptoolbox's, or ties with it exactly
-    assert "| 961 |" in out and "| 10,201 |" in out and "not run" in out
+    assert "| NO (" not in out  # every policy matches pymdptoolbox's, or ties with it exactly
+    assert "| 961 |" in out and "| 3,025 |" in out
     assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -853,19 +853,24 @@ class SparseMDP:
         P = sparse.csr_array(mdp.P.reshape(mdp.n_states * mdp.n_actions, mdp.n_states))
         return cls(P, mdp.expected_reward(), mdp.gamma, mdp.terminal, mdp.initial, mdp.name)
 
-    def to_tabular(self) -> TabularMDP:
+    def to_tabular(self, max_entries: int = 20_000_000) -> TabularMDP:
         """The dense :class:`TabularMDP`, for small MDPs and the lab's dense exercises.
 
         Only expected rewards are stored, so ``R[s, a, s']`` comes back as ``r(s, a)`` for
         every ``s'``: the same values and backups, not the same per-outcome rewards.
 
+        Args:
+            max_entries: refuse above this many entries per dense array (8 bytes each; the
+                default is 160 MB per array, and ``P`` and ``R`` are two of them).
+
         Raises:
-            MemoryError: above 20 000 000 entries (160 MB per dense array).
+            MemoryError: above ``max_entries``.
         """
         size = self.n_states * self.n_actions * self.n_states
-        if size > 20_000_000:
+        if size > max_entries:
             raise MemoryError(f"{self.name} as dense arrays would hold {size:,} entries per "
-                              "array; keep it sparse")
+                              f"array ({16 * size / 1e9:.1f} GB for P and R); keep it sparse, "
+                              "or pass a larger max_entries")
         P = self.P.toarray().reshape(self.n_states, self.n_actions, self.n_states)
         R = np.broadcast_to(self.reward[:, :, None], P.shape)
         return TabularMDP(P, R, self.gamma, self.terminal, self.initial, self.name)
