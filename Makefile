@@ -76,8 +76,9 @@ instructor: $(STAMP) ## JupyterLab with nbgrader's formgrader on the course root
 	cd autograder && ../$(BIN)/jupyter lab --no-browser \
 	  --ServerApp.root_dir=$${RLCOURSE_COURSE_ROOT:-$(CURDIR)} $(ROOT_FLAG) $(ARGS)
 
-# Tests look at the grader's HTML feedback in a real headless browser.
-testdeps: ## chromium for the headless-browser tests
+# Tests look at the grader's HTML feedback and formgrader in a real headless browser, and
+# grade into a real PostgreSQL gradebook (a throwaway server each test starts and stops).
+testdeps: ## chromium and PostgreSQL for the browser and gradebook tests
 	@if ! command -v chromium >/dev/null; then \
 	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing chromium for the headless-browser tests (apt-get)"; \
@@ -85,6 +86,15 @@ testdeps: ## chromium for the headless-browser tests
 	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)); \
 	  else \
 	    echo "warning: chromium not found; the headless-browser tests will be skipped"; \
+	  fi; \
+	fi
+	@if ! ls /usr/lib/postgresql/*/bin/initdb >/dev/null 2>&1; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing PostgreSQL for the gradebook tests (apt-get)"; \
+	    (DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null 2>&1 || \
+	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq postgresql >/dev/null)); \
+	  else \
+	    echo "warning: PostgreSQL not found; the PostgreSQL gradebook tests will be skipped"; \
 	  fi; \
 	fi
 

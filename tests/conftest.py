@@ -94,6 +94,32 @@ def pytest_configure(config):
     torch.set_num_threads(1)
 
 
+# Components a test may skip without where they are missing (a contributor's laptop), but that
+# CI installs: .ci/run sets RLCOURSE_REQUIRE to their names, and then such a skip fails.
+REQUIRED_COMPONENTS = {"bubblewrap": ("bubblewrap",), "chromium": ("chromium",),
+                       "postgresql": ("postgresql", "postgres user")}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A skip that names a component listed in ``RLCOURSE_REQUIRE`` is turned into a failure."""
+    import os
+
+    outcome = yield
+    report = outcome.get_result()
+    required = os.environ.get("RLCOURSE_REQUIRE", "").replace(",", " ").split()
+    if not report.skipped or not required:
+        return
+    reason = str(report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr)
+    for name in required:
+        if any(word in reason.lower() for word in REQUIRED_COMPONENTS.get(name, (name,))):
+            report.outcome = "failed"
+            report.longrepr = (f"{item.nodeid} skipped, but RLCOURSE_REQUIRE says {name} must be "
+                               f"present here: {reason}. Install it (make testdeps does, as "
+                               "root with apt), or run without RLCOURSE_REQUIRE outside CI.")
+            return
+
+
 def shared_once(tmp_path_factory, key: str, build) -> dict:
     """``build(folder)`` once per test run, even when xdist runs tests on several workers.
 
@@ -218,16 +244,19 @@ def exercise_cells(lab: str) -> dict[str, frozenset[str]]:
     return out
 
 
-def mutant_first_failure(lab: str, mutant, seed: int, mode: str = "direct"):
+def mutant_first_failure(lab: str, mutant, seed: int, mode: str = "direct",
+                         only_hidden: bool = False):
     """The first failing verdict of the checks of a mutant's test cell (each check visible,
-    then hidden, in the order the cell calls them), or None."""
+    then hidden, in the order the cell calls them; with ``only_hidden``, the hidden checks
+    alone, as they run when the visible ones pass), or None."""
     from rlcourse.checks import run_check
 
     namespace = mutant_namespace(lab, mutant)
-    names = list(dict.fromkeys(c.name for c in check_calls(lab)[mutant.test_cell]))
+    names = list(dict.fromkeys(c.name for c in check_calls(lab)[mutant.test_cell]
+                               if c.hidden or not only_hidden))
     args = check_args(lab)
     for name in names:
-        for hidden in (False, True):
+        for hidden in (True,) if only_hidden else (False, True):
             verdict = run_check(name, *student_functions(namespace, args[name], mode), seed=seed,
                                 hidden=hidden)
             if not verdict.passed:

@@ -28,7 +28,10 @@ def graded_checks(lab: str):
 def test_the_reference_passes_every_check_through_the_bridge(lab):
     namespace = dict(vars(importlib.import_module(f"rlcourse.reference.{lab}")))
     bridge = LoopbackBridge(namespace)
-    for c in graded_checks(lab):
+    checks = list(graded_checks(lab))
+    assert {c.hidden for c in checks} == {False, True}, \
+        f"{lab}: expected visible and hidden checks in its graded cells, found {checks}"
+    for c in checks:
         verdict = run_check(c.name, *(bridge.function(a) for a in c.args), seed=c.seed,
                             hidden=c.hidden)
         assert verdict.passed, f"{c.name} (hidden={c.hidden}): {verdict.message}"

@@ -7,8 +7,10 @@ student's definitions) is read from its solution notebook, never typed again her
 * the reference passes every check for 20 seeds, as in a notebook, and for 2 seeds through
   the grader's data-only bridge;
 * every exercise has at least 3 known mistakes in ``tests/mutants/labNN.py``, and each fails
-  a check of its exercise with a message that contains its phrase: on 3 seeds in the
-  notebook, and at seed 0 through the bridge.
+  a check of its exercise with a message that contains its phrase: on 2 seeds in the
+  notebook, and at seed 0 through the bridge;
+* the hidden checks alone, at the grading seed, catch each mistake too, or its catalogue
+  says why they cannot.
 
 What is particular to a lab (its oracles, closed forms, figures) stays in
 ``tests/test_checks_labNN.py``.
@@ -28,6 +30,7 @@ from tests.conftest import (
     check_args,
     check_calls,
     mutant_first_failure,
+    mutant_namespace,
     mutants_of,
     solution_path,
     student_functions,
@@ -35,7 +38,8 @@ from tests.conftest import (
 
 SEEDS = range(20)
 BRIDGE_SEEDS = (0, 1)
-MUTANT_RUNS = [(0, "direct"), (1, "direct"), (2, "direct"), (0, "bridge")]
+# Seed 0 is the grading seed. The hidden checks alone get a run of their own (below).
+MUTANT_RUNS = [(0, "direct"), (1, "direct"), (0, "bridge")]
 
 
 def short(lab: str) -> str:
@@ -112,6 +116,49 @@ def test_each_mistake_fails_with_a_message_that_names_it(lab, index, seed, mode)
     assert mutant.message in verdict.message, verdict.message
     assert re.fullmatch(rf"{re.escape(verdict.name)}/[a-z0-9_]+", verdict.mistake), \
         verdict.mistake
+
+
+def every_mutant_once() -> list:
+    return [pytest.param(lab, i, id=f"{short(lab)}-{m.name}")
+            for lab in LABS for i, m in enumerate(mutants_of(lab))]
+
+
+@pytest.mark.parametrize(("lab", "index"), every_mutant_once())
+def test_the_hidden_checks_alone_catch_each_mistake(lab, index):
+    """Grading runs the hidden checks after the visible ones pass, so a hidden check must catch
+    mistakes by itself: here each mutant meets only its exercise's hidden checks, at the
+    grading seed. A mistake they cannot catch says why in its catalogue (``hidden_misses``),
+    and that note is tested too, so it goes once they do."""
+    mutant = mutants_of(lab)[index]
+    verdict = mutant_first_failure(lab, mutant, 0, only_hidden=True)
+    if mutant.hidden_misses:
+        assert verdict is None, (f"the catalogue says the hidden checks miss {mutant.name!r} "
+                                 f"({mutant.hidden_misses}), but they catch it: "
+                                 f"{verdict.message}. Remove the note")
+    else:
+        assert verdict is not None, \
+            f"the hidden checks of {mutant.test_cell}, run alone, do not catch: {mutant.name}"
+
+
+def mutants_only_hidden_cases_catch() -> list:
+    return [pytest.param(lab, i, id=f"{short(lab)}-{m.name}")
+            for lab in LABS for i, m in enumerate(mutants_of(lab)) if m.visible_passes]
+
+
+@pytest.mark.parametrize(("lab", "index"), mutants_only_hidden_cases_catch())
+def test_a_mistake_that_passes_every_visible_check_fails_a_hidden_one(lab, index):
+    from rlcourse.checks import run_check
+
+    mutant = mutants_of(lab)[index]
+    namespace = mutant_namespace(lab, mutant)
+    for call in check_calls(lab)[mutant.test_cell]:
+        if not call.hidden:
+            functions = student_functions(namespace, check_args(lab)[call.name], "direct")
+            for seed in (0, 1):
+                verdict = run_check(call.name, *functions, seed=seed)
+                assert verdict.passed, f"{mutant.name} fails visible {call.name}: {verdict.message}"
+    verdict = mutant_first_failure(lab, mutant, 0, only_hidden=True)
+    assert verdict is not None and mutant.message in verdict.message, verdict
 
 
 @pytest.mark.parametrize("lab", LABS)

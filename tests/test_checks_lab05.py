@@ -98,6 +98,7 @@ def test_policy_iteration_and_value_iteration_agree_on_frozen_lake(map_name):
     np.testing.assert_array_equal(reference.greedy(q_vi), pi)
     np.testing.assert_allclose(q_vi, q, atol=1e-7)
     values = [reference.v_from_q(q_i, pi_i) for pi_i, q_i in history]
+    assert len(values) >= 3, f"policy iteration stopped after {len(values)} evaluations"
     for before, after in zip(values, values[1:], strict=False):
         assert (after >= before - 1e-10).all()
     pi_modified, q_modified, _ = reference.policy_iteration(mdp, k=5)
@@ -109,7 +110,10 @@ def test_modified_policy_iteration_with_one_backup_is_value_iteration():
     mdp = TabularMDP.random(6, 3, gamma=0.9, seed=7, n_terminal=1)
     _, _, iterates = oracles.vi_trace(mdp, 1e-10, 5000)
     _, _, history = reference.policy_iteration(mdp, k=1, max_iterations=5000)
-    for (_, q_i), q_vi in zip(history, iterates, strict=False):
+    # Both stop at the first change below tol; with one backup per evaluation the policy is
+    # already stable there, so the two sequences have the same length, iterate by iterate.
+    assert len(history) == len(iterates) > 10
+    for (_, q_i), q_vi in zip(history, iterates, strict=True):
         np.testing.assert_allclose(q_i, q_vi, atol=1e-12)
 
 
@@ -170,7 +174,7 @@ def test_bad_arguments_are_rejected_naming_the_argument(call, message):
 
 
 def test_pymdptoolbox_finds_the_same_optimal_policy():
-    mdptoolbox = pytest.importorskip("mdptoolbox.mdp")
+    import mdptoolbox.mdp as mdptoolbox  # pinned: a failed import is a failure, not a skip
     mdp = TabularMDP.random(20, 4, gamma=0.9, seed=3)
     q, _ = reference.value_iteration(mdp, tol=1e-12)
     solver = mdptoolbox.PolicyIteration(np.transpose(mdp.P, (1, 0, 2)),

@@ -80,3 +80,47 @@ def test_xdist_keeps_a_group_on_one_worker(tmp_path):
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     workers = {(tmp_path / f"seen-{i}").read_text() for i in range(6)}
     assert len(workers) == 1, f"the group ran on {sorted(workers)}"
+
+
+def test_a_skip_for_a_required_component_fails_where_ci_requires_it(tmp_path):
+    """.ci/run sets RLCOURSE_REQUIRE: there, a test that skips because chromium, bubblewrap or
+    PostgreSQL is missing fails the run; without it (a contributor's laptop) it stays a skip,
+    and skips for other reasons are never touched. Runs the suite's own hook, under xdist."""
+    import os
+    import subprocess
+
+    (tmp_path / "test_skips.py").write_text(
+        "import pytest\n"
+        "def test_browser():\n"
+        "    pytest.skip('chromium is not installed (make testdeps installs it)')\n"
+        "@pytest.mark.skipif(True, reason='needs bubblewrap')\n"
+        "def test_sandbox():\n"
+        "    pass\n"
+        "def test_unrelated():\n"
+        "    pytest.skip('only on Windows')\n")
+    config = ["-p", "no:cacheprovider", "-p", "tests.conftest", "-o", "addopts=", "-n", "2",
+              "-rA", str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    env.pop("RLCOURSE_REQUIRE", None)
+    relaxed = subprocess.run([sys.executable, "-m", "pytest", *config], cwd=tmp_path, env=env,
+                             capture_output=True, text=True, timeout=300)
+    assert relaxed.returncode == 0 and "3 skipped" in relaxed.stdout, relaxed.stdout[-2000:]
+    strict = subprocess.run([sys.executable, "-m", "pytest", *config], cwd=tmp_path,
+                            env={**env, "RLCOURSE_REQUIRE": "bubblewrap chromium postgresql"},
+                            capture_output=True, text=True, timeout=300)
+    assert strict.returncode == 1, strict.stdout[-2000:]
+    # A skip inside the test fails it; a skipif mark skips at setup, which becomes an error.
+    assert "1 failed, 1 skipped, 1 error" in strict.stdout, strict.stdout[-2000:]
+    assert "RLCOURSE_REQUIRE says chromium must be present" in strict.stdout
+    assert "RLCOURSE_REQUIRE says bubblewrap must be present" in strict.stdout
+
+
+def test_ci_requires_the_sandbox_the_browser_and_postgresql_and_make_installs_them():
+    ci = (REPO / ".ci" / "run").read_text()
+    assert 'RLCOURSE_REQUIRE="bubblewrap chromium postgresql"' in ci
+    assert ci.index("export RLCOURSE_REQUIRE") < ci.index("\nmake test")
+    makefile = (REPO / "Makefile").read_text()
+    testdeps = makefile[makefile.index("\ntestdeps:"):makefile.index("\ntest:")]
+    assert "apt-get install -y -qq chromium" in testdeps
+    assert "apt-get install -y -qq postgresql" in testdeps
+    assert "bubblewrap" in makefile[makefile.index("\nsysdeps:"):makefile.index("\nlab:")]

@@ -341,7 +341,9 @@ def grade_the_batch(root: Path) -> dict:
     for path in folder.iterdir():
         late = path.stem == LATE
         os.utime(path, (ON_TIME + 27 * 3600 * late,) * 2, follow_symlinks=False)
-    limits = Limits(cell_seconds=30, memory_bytes=3 * 1024**3, processes=64)
+    # cell_seconds is the hang guard the infinite loop meets; correct cells need a few seconds
+    # each, and 90 leaves a loaded machine room without turning slowness into lost points.
+    limits = Limits(cell_seconds=90, memory_bytes=3 * 1024**3, processes=64)
     # The grader's secrets: one in its environment, and its hidden checks outside the
     # checkout. The workers inherit both.
     shutil.rmtree(ELSEWHERE, ignore_errors=True)
@@ -389,7 +391,8 @@ def test_every_case_gets_its_expected_outcome(batch):
             wrong.append(f"{name}: flags {r['flags']} lack {expect['flag']!r}")
         if "problem" in expect and not any(expect["problem"] in p for p in r["problems"]):
             wrong.append(f"{name}: problems {r['problems']} lack {expect['problem']!r}")
-        if r["isolation"] not in (None, "bubblewrap"):
+        # No kernel at all (isolation None) only where the case expects grading to stop first.
+        if r["isolation"] != "bubblewrap" and not (r["isolation"] is None and "error" in expect):
             wrong.append(f"{name}: graded without the sandbox ({r['isolation']})")
     assert not wrong, "\n".join(wrong)
 

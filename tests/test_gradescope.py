@@ -74,6 +74,7 @@ def test_the_bundle_grades_the_solution_full_marks(bundle, tmp_path):
 def test_the_bundle_grades_the_blank_lab_zero_and_explains(bundle, tmp_path):
     results = run_autograder(bundle, tmp_path, lab_path("lab01_mdps").read_bytes())
     assert results["score"] == 0.0
+    assert results["tests"], "the blank lab produced no test results"
     assert all("NotImplementedError" in t["output"] for t in results["tests"])
 
 

@@ -184,7 +184,11 @@ def test_the_solution_scores_full_marks(graded):
 
 @per_lab("graded")
 def test_the_released_lab_fails_every_graded_test(graded):
-    for cell, t in graded["tests"]["blank"].items():
+    blank = graded["tests"]["blank"]
+    assert blank and blank.keys() == graded["tests"]["reference"].keys(), \
+        f"graded cells of the blank lab: {sorted(blank)}; of the reference: " \
+        f"{sorted(graded['tests']['reference'])}"
+    for cell, t in blank.items():
         assert t["points"] == 0 and t["max_points"] > 0, f"{cell}: {t['messages']}"
         assert any("Replace `raise NotImplementedError()`" in m for m in t["messages"]), \
             t["messages"]
@@ -244,6 +248,7 @@ def test_nbgrader_autograde_gives_the_solution_full_marks_and_the_lab_zero(nbgra
     for cell, (score, max_score) in scores["reference"].items():
         assert score == max_score > 0, f"{cell}: {score}/{max_score}"
     assert sum(s for s, _ in scores["reference"].values()) == total_points(nbgraded["lab"])
+    assert scores["blank"] and scores["blank"].keys() == scores["reference"].keys(), scores
     for cell, (score, max_score) in scores["blank"].items():
         assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
 

@@ -43,7 +43,7 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
                               start_new_session=True)
     output = []
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 600  # a hang guard, not a speed test
         url = None
         while time.monotonic() < deadline and url is None:
             line = server.stdout.readline()
@@ -52,16 +52,18 @@ def test_make_lab_serves_the_lab_notebook_headless(tmp_path):
             output.append(line)
             match = re.search(rf"(http://127\.0\.0\.1:{port}/lab\?token=\S+)", line)
             url = match.group(1) if match else None
-        assert url, "make lab printed no URL:\n" + "".join(output)
+        assert url, "make lab printed no URL (hung, or it failed):\n" + "".join(output)
 
         base = f"http://127.0.0.1:{port}"
         # The URL is logged as the server starts; give it a moment to accept connections.
-        for _ in range(60):
+        for _ in range(600):  # up to 5 minutes: a hang guard
             try:
                 status = urllib.request.urlopen(f"{base}/api/status?token={token}", timeout=5)
                 break
             except OSError:
                 time.sleep(0.5)
+        else:
+            raise AssertionError("make lab's server never answered (hung):\n" + "".join(output))
         assert status.status == 200
         page = urllib.request.urlopen(urllib.request.Request(
             f"{base}/lab/tree/lab01_mdps/lab01_mdps.ipynb",

@@ -163,7 +163,8 @@ def test_a_cell_that_hangs_is_stopped_at_its_time_limit(tmp_path):
         kernel.start()
         assert kernel.execute("while True: pass").status == "timeout"
         kernel.start()  # a restart gives a working kernel again
-        assert kernel.execute("print(1 + 1)").stdout == "2\n"
+        # The 3 s limit is for the hang; a slow machine may need longer to answer at all.
+        assert kernel.execute("print(1 + 1)", timeout=300).stdout == "2\n"
     finally:
         kernel.shutdown()
 

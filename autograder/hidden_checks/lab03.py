@@ -26,6 +26,7 @@ from rlcourse.checks.lab03 import (
     run_returns,
     run_trajectory_score,
     run_vpg,
+    steps_to_fall,
     unbiased_with_baseline,
     value_batch,
 )
@@ -442,7 +443,15 @@ def hidden_collect_batch(collect_batch, *, seed: int = 0) -> int:
                       HashPolicy(low=-3.0, high=3.0, act_dim=1), 45, 1400 + seed)
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 8},
                       HashPolicy(n_actions=2), 8, 1401 + seed)
-    return 2
+    # The visible edge cases on other episodes: a fall on the batch's last step, a fall on
+    # the time limit's last step, and episodes that end on their first step.
+    fall = steps_to_fall(HashPolicy(n_actions=2), 1402 + seed)
+    run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, 1402 + seed)
+    run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": fall},
+                      HashPolicy(n_actions=2), fall + 5, 1402 + seed)
+    run_collect_batch(collect_batch, "FrozenLake-v1", {"desc": ["HS", "FG"], "is_slippery": False},
+                      HashPolicy(n_actions=4), 5 + seed % 2, 1403 + seed)
+    return 5
 
 
 @register("lab03.vpg", hidden=True)

@@ -340,7 +340,11 @@ def hidden_kl_estimators(kl_k1, kl_k3, *, seed: int = 0) -> int:
         got = as_values(call(fn, log_ratio.clone(), describe=describe), describe, (50,))
         if not close(got, want, atol=1e-12, rtol=1e-9):
             fail(f"{describe} is wrong on wide log-ratios", "unnamed")
-    return 2
+    # The visible cases (tiny ratios among them, where exp(x) - 1 loses its digits) on other
+    # numbers.
+    from rlcourse.checks.lab04 import check_kl_estimators
+
+    return 2 + check_kl_estimators(kl_k1, kl_k3, seed=1000 + seed)
 
 
 @register("lab04.fisher_vector_product", hidden=True)
@@ -385,7 +389,11 @@ def hidden_line_search(line_search, *, seed: int = 0) -> int:
     run_line_search(line_search, problem, np.asarray(problem.g) * 0.01, 1.0, 0.9, 0,
                     "line_search(theta0, a short full_step, evaluate, max_kl=1.0, "
                     "backtrack_coef=0.9, max_backtracks=0)")
-    return 2
+    # The visible cases (steps that break only the KL, only the improvement, or both) on other
+    # problems.
+    from rlcourse.checks.lab04 import check_line_search
+
+    return 2 + check_line_search(line_search, seed=1000 + seed)
 
 
 @register("lab04.trpo_step", hidden=True)
@@ -396,7 +404,10 @@ def hidden_trpo_step(trpo_step, *, seed: int = 0) -> int:
     run_trpo_step(trpo_step, spec, rng, 80, 0.001, "a small categorical")
     spec = POLICY_SPECS["gaussian"] | {"seed": 1461 + seed, "init_log_std": -1.0}
     run_trpo_step(trpo_step, spec, rng, 64, 0.05, "a narrow Gaussian")
-    return 2
+    # The visible cases (a full step the line search must shrink among them) on other policies.
+    from rlcourse.checks.lab04 import check_trpo_step
+
+    return 2 + check_trpo_step(trpo_step, seed=1000 + seed)
 
 
 @register("lab04.ppo_loss", hidden=True)
@@ -446,6 +457,10 @@ def hidden_ppo(ppo, *, seed: int = 0) -> int:
 
 @register("lab04.trpo", hidden=True)
 def hidden_trpo(trpo, *, seed: int = 0) -> int:
+    # Three sub-envs whose time limit (step 200) falls inside the first batch: the structure
+    # replayed against the definitions, with truncations kept apart from terminations.
+    run_trpo(trpo, TIME_LIMITED, 1, 1612 + seed, None, n_envs=3, n_steps=210, gamma=0.95,
+             lam=0.85, max_kl=0.01, vf_epochs=1, normalize_reward=False)
     run_trpo(trpo, "InvertedPendulum-v5", 12_288, 1610 + seed, 30.0, n_envs=2, n_steps=512,
              gamma=0.97, lam=0.92, max_kl=0.02, normalize_reward=False)
-    return 1
+    return 2

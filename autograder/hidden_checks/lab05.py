@@ -549,6 +549,10 @@ def hidden_policy_iteration(policy_iteration, *, seed: int = 0) -> int:
     mdp = random_mdp(20, 4, gamma=0.9, seed=8000 + seed, n_terminal=2, branching=5)
     run_policy_iteration(policy_iteration, mdp, int(rng.integers(2, 6)), 5000)
     n += 1
+    # One backup per evaluation is value iteration, iterate by iterate (k is honoured).
+    mdp = random_mdp(12, 3, gamma=0.8, seed=8500 + seed, n_terminal=1)
+    run_policy_iteration(policy_iteration, mdp, 1, 5000)
+    n += 1
     # max_iterations caps the number of evaluations.
     mdp = random_mdp(15, 4, gamma=0.95, seed=9000 + seed)
     describe = f"policy_iteration({label(mdp)}, k=1, tol=1e-10, max_iterations=3)"

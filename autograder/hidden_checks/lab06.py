@@ -22,6 +22,7 @@ from rlcourse.checks.lab06 import (
     check_reproducible,
     check_sarsa_is_safe,
     check_update,
+    check_uses_rng,
     greedy_cliff_return,
     make_boltzmann,
     make_epsilon_greedy,
@@ -29,6 +30,7 @@ from rlcourse.checks.lab06 import (
     uniform_behaviour,
 )
 from rlcourse.checks.oracles import oracle_def
+from rlcourse.checks.toolkit import fmt
 
 # ---------------------------------------------------------------------------------------------
 # Oracles the visible checks ask for by name (rlcourse.checks.oracles)
@@ -65,6 +67,11 @@ def hidden_epsilon_greedy(epsilon_greedy, *, seed: int = 0) -> int:
     # A column of a table: a strided view, not a fresh array.
     table = rng.normal(size=(5, 3))
     check_epsilon_greedy_case(epsilon_greedy, table[:, 1], 0.3, 10_000, seed + n)
+    n += 1
+    # Every draw from the rng it is given, with another epsilon and action count.
+    q_values = rng.normal(size=6)
+    check_uses_rng(epsilon_greedy, (q_values, 0.7),
+                   f"epsilon_greedy(q_values={fmt(q_values)}, epsilon=0.7, rng)", seed + 50)
     return n + 1
 
 

@@ -495,6 +495,8 @@ def hidden_dqn(dqn, *, seed: int = 0) -> int:
                     gradient_steps=1, train_freq=3, gamma=0.9, eps_end=0.2,
                     env_kwargs={"max_episode_steps": 20})
     run_dqn(dqn, "CartPole-v1", 300, seed + 1, settings, None)
+    # Double DQN's target, replayed against the definition, with the same other settings.
+    run_dqn(dqn, "CartPole-v1", 300, seed + 2, dict(settings, double=True), None)
     run_dqn(dqn, "CartPole-v1", LEARNING_STEPS, seed + 1000, LEARNING, THRESHOLD,
             structure=False)
-    return 2
+    return 3

@@ -88,18 +88,27 @@ class ConstantPolicy(Portable):
 
 
 class RecordingPolicy(Portable):
-    """Wraps a policy and records every observation it is shown."""
+    """Wraps a policy and records every observation it is shown.
+
+    With ``limit`` (a rollout's ``max_steps``), asking for one action more than that fails at
+    once, so a rollout that ignores ``max_steps`` on an env that never ends stops with a
+    message instead of running forever.
+    """
 
     sync = ("seen",)
 
-    def __init__(self, policy: Callable):
+    def __init__(self, policy: Callable, limit: int | None = None):
         self.policy = policy
+        self.limit = None if limit is None else int(limit)
         self.seen: list[np.ndarray] = []
 
     def portable_args(self) -> dict:
-        return {"policy": self.policy}
+        return {"policy": self.policy, "limit": self.limit}
 
     def __call__(self, obs):
+        if self.limit is not None and len(self.seen) >= self.limit:
+            fail(f"`rollout` must stop at `truncated` too: it asked the policy for action "
+                 f"{len(self.seen) + 1} with max_steps={self.limit}", "ignores_max_steps")
         self.seen.append(np.array(obs, copy=True))
         return self.policy(obs)
 

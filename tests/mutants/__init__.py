@@ -27,6 +27,11 @@ class Mutant:
         test_cell: the ``grade_id`` of the graded test cell (the exercise) that must lose its
             points. The checks it runs, and the student's definitions each takes, are read
             from that cell of the solution notebook.
+        hidden_misses: empty when the exercise's hidden checks, run alone, catch the mistake
+            too (the usual case, tested); otherwise why they cannot, which is tested as well,
+            so that the note goes once they do.
+        visible_passes: the mistake passes every visible check and only the hidden cases
+            catch it (tested both ways): the reason grading runs hidden cases at all.
     """
 
     name: str
@@ -34,3 +39,5 @@ class Mutant:
     edits: tuple[tuple[str, str], ...]
     message: str
     test_cell: str
+    hidden_misses: str = ""
+    visible_passes: bool = False

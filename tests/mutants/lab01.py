@@ -38,6 +38,12 @@ MUTANTS = [
           "truncated = truncated or (t == max_steps - 1 and not terminated)"),),
         "marked both terminated and truncated", "check_rollout"),
     Mutant(
+        "stores each action as an int, which only a Discrete action space survives",
+        "rollout",
+        (("        actions.append(action)\n",
+          "        actions.append(int(np.asarray(action).ravel()[0]))\n"),),
+        "InvertedPendulum-v5", "check_rollout", visible_passes=True),
+    Mutant(
         "resets without the seed",
         "rollout",
         (("obs, _ = env.reset(seed=seed)", "obs, _ = env.reset()"),),

@@ -171,14 +171,19 @@ def run_rollout(rollout: Callable, env_id: str, policy: Callable, policy_name: s
     limit = f", max_episode_steps={env_kwargs['max_episode_steps']}" \
         if "max_episode_steps" in env_kwargs else ""
     describe = f"rollout({env_id}{limit}, {policy_name}, max_steps={max_steps}, seed={seed})"
-    recorder = RecordingPolicy(policy)
+    recorder = RecordingPolicy(policy, limit=max_steps)
     try:
         traj = call(rollout, env, recorder, max_steps, seed, describe=describe)
         shape = env.observation_space.shape if obs_shape is None else obs_shape
+        action_shape = tuple(env.action_space.shape or ())
     finally:
         env.close()
     fields = well_formed(traj, describe, tuple(shape))
     T = fields["rewards"].shape[0]
+    if fields["actions"].shape[1:] != action_shape:
+        fail(f"{describe}: actions should have shape {(T, *action_shape)}, one action of the "
+             f"env's action space {action_shape} per step, got {fields['actions'].shape}: keep "
+             "each action as the policy returned it", mistake="action_shape")
     if T > max_steps:
         fail(
             f"`rollout` must stop at `truncated` too: the episode at seed {seed} ran past "
