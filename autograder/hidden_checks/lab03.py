@@ -22,11 +22,11 @@ from rlcourse.checks.lab03 import (
     run_advantage,
     run_baseline,
     run_collect_batch,
+    run_episode_edge_cases,
     run_pg_estimate,
     run_returns,
     run_trajectory_score,
     run_vpg,
-    steps_to_fall,
     unbiased_with_baseline,
     value_batch,
 )
@@ -445,12 +445,7 @@ def hidden_collect_batch(collect_batch, *, seed: int = 0) -> int:
                       HashPolicy(n_actions=2), 8, 1401 + seed)
     # The visible edge cases on other episodes: a fall on the batch's last step, a fall on
     # the time limit's last step, and episodes that end on their first step.
-    fall = steps_to_fall(HashPolicy(n_actions=2), 1402 + seed)
-    run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, 1402 + seed)
-    run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": fall},
-                      HashPolicy(n_actions=2), fall + 5, 1402 + seed)
-    run_collect_batch(collect_batch, "FrozenLake-v1", {"desc": ["HS", "FG"], "is_slippery": False},
-                      HashPolicy(n_actions=4), 5 + seed % 2, 1403 + seed)
+    run_episode_edge_cases(collect_batch, 1402 + seed, 5, 5 + seed % 2)
     return 5
 
 

@@ -40,6 +40,20 @@ def _as_float_array(name: str, value: object, ndim: int) -> np.ndarray:
     return array
 
 
+def _initial_distribution(initial, terminal: np.ndarray) -> np.ndarray:
+    """The start distribution mu: ``initial`` checked, or uniform over the non-terminal states
+    (over all states if every one is terminal) when it is None."""
+    n_states = terminal.shape[0]
+    if initial is None:
+        mu = (~terminal).astype(np.float64)
+        return mu / mu.sum() if mu.sum() > 0 else np.full(n_states, 1 / n_states)
+    mu = _as_float_array("initial", initial, 1)
+    if mu.shape != (n_states,) or not np.isclose(mu.sum(), 1.0):
+        raise ValueError(f"initial must be a distribution of shape ({n_states},), got shape "
+                         f"{mu.shape} summing to {mu.sum():.4g}")
+    return mu
+
+
 @dataclass(frozen=True)
 class TabularMDP(Portable):
     """A finite MDP ``(S, A, P, R, gamma, mu)`` with terminal states.
@@ -92,17 +106,7 @@ class TabularMDP(Portable):
         for s in np.flatnonzero(terminal):
             P[s, :, s] = 1.0
         R[terminal] = 0.0
-        if self.initial is None:
-            initial = (~terminal).astype(np.float64)
-            initial = initial / initial.sum() if initial.sum() > 0 else \
-                np.full(n_states, 1 / n_states)
-        else:
-            initial = _as_float_array("initial", self.initial, 1)
-            if initial.shape != (n_states,) or not np.isclose(initial.sum(), 1.0):
-                raise ValueError(
-                    f"initial must be a distribution of shape ({n_states},), got shape "
-                    f"{initial.shape} summing to {initial.sum():.4g}"
-                )
+        initial = _initial_distribution(self.initial, terminal)
         for name, value in (("P", P), ("R", R), ("terminal", terminal), ("initial", initial)):
             value.setflags(write=False)
             object.__setattr__(self, name, value)
@@ -756,15 +760,7 @@ class SparseMDP:
             reward = np.where(terminal[:, None], 0.0, reward)
         P.eliminate_zeros()
         P.sort_indices()
-        if self.initial is None:
-            initial = (~terminal).astype(np.float64)
-            initial = initial / initial.sum() if initial.sum() > 0 else \
-                np.full(n_states, 1 / n_states)
-        else:
-            initial = _as_float_array("initial", self.initial, 1)
-            if initial.shape != (n_states,) or not np.isclose(initial.sum(), 1.0):
-                raise ValueError(f"initial must be a distribution of shape ({n_states},), got "
-                                 f"shape {initial.shape} summing to {initial.sum():.4g}")
+        initial = _initial_distribution(self.initial, terminal)
         for array in (P.data, P.indices, P.indptr, reward, terminal, initial):
             array.setflags(write=False)
         for name, value in (("P", P), ("reward", reward), ("terminal", terminal),

@@ -649,17 +649,23 @@ def check_collect_batch(collect_batch: Callable, *, seed: int = 0) -> int:
     # A batch of one step: the episode goes on, so the batch cuts it there.
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": 10},
                       HashPolicy(n_actions=2), 1, 41 + seed)
+    run_episode_edge_cases(collect_batch, 42 + seed, 7, 4 + seed % 3)
+    return 5
+
+
+def run_episode_edge_cases(collect_batch: Callable, seed: int, extra_steps: int,
+                           first_step_batch: int) -> None:
+    """Episodes that end where a batch is easy to get wrong, from ``reset(seed=seed)``."""
     # The pole falls on the batch's very last step: terminated there, and not also cut.
-    fall = steps_to_fall(HashPolicy(n_actions=2), 42 + seed)
-    run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, 42 + seed)
+    fall = steps_to_fall(HashPolicy(n_actions=2), seed)
+    run_collect_batch(collect_batch, "CartPole-v1", {}, HashPolicy(n_actions=2), fall, seed)
     # The pole falls on the step the time limit ends: the env says terminated and truncated
     # at once (either truncated flag is accepted there); then a new episode starts.
     run_collect_batch(collect_batch, "CartPole-v1", {"max_episode_steps": fall},
-                      HashPolicy(n_actions=2), fall + 7, 42 + seed)
+                      HashPolicy(n_actions=2), fall + extra_steps, seed)
     # A hole left of the start, where the policy steps: every episode ends on its first step.
     run_collect_batch(collect_batch, "FrozenLake-v1", {"desc": ["HS", "FG"], "is_slippery": False},
-                      HashPolicy(n_actions=4), 4 + seed % 3, 43 + seed)
-    return 5
+                      HashPolicy(n_actions=4), first_step_batch, seed + 1)
 
 
 def steps_to_fall(policy: HashPolicy, seed: int) -> int:
