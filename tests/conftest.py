@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import sys
 from pathlib import Path
 
@@ -45,6 +46,52 @@ def solution_path(lab: str) -> Path:
 
 def lab_path(lab: str) -> Path:
     return REPO / "labs" / lab / f"{lab}.ipynb"
+
+
+SOLUTION_BLOCK = re.compile(r"^[ \t]*### BEGIN SOLUTION\n(.*?)^[ \t]*### END SOLUTION(?:\n|$)",
+                            re.S | re.M)
+STUB = re.compile(r"^[ \t]*# YOUR CODE HERE\n[ \t]*raise NotImplementedError\(\)(?:\n|$)", re.M)
+
+
+def saved_by_jupyterlab(nb: dict) -> dict:
+    """``nb`` as JupyterLab leaves it after a student ran it and saved: outputs and execution
+    counts on code cells, and the front end's own metadata."""
+    nb["metadata"]["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
+    nb["metadata"]["toc-autonumbering"] = True
+    for i, c in enumerate(nb["cells"]):
+        c["metadata"].update({"collapsed": False, "jupyter": {"source_hidden": False},
+                              "scrolled": True, "trusted": True})
+        if c["cell_type"] == "code":
+            c["execution_count"] = i
+            c["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "hi\n"}]
+    return nb
+
+
+def filled_in(lab: str) -> dict:
+    """The released lab as a student hands it in: each ``raise NotImplementedError()`` stub
+    replaced by the reference's answer, typed where the stub was, and saved by JupyterLab.
+
+    Nothing comes from the instructor's source but the answers: the hidden tests, the cell
+    metadata and every other cell are the release's. The filled cell must equal the source's
+    answer cell with its solution markers taken out, so the answers land where they belong.
+    """
+    released = load_notebook(lab_path(lab))
+    source = cells_by_grade_id(solution_path(lab))
+    filled = 0
+    for cell in released["cells"]:
+        meta = cell.get("metadata", {}).get("nbgrader", {})
+        if not meta.get("solution"):
+            continue
+        reference = cell_source(source[meta["grade_id"]])
+        answers = iter(SOLUTION_BLOCK.findall(reference))
+        text, stubs = STUB.subn(lambda _, answers=answers: next(answers), cell_source(cell))
+        assert stubs >= 1 and next(answers, None) is None, \
+            f"{lab}: {meta['grade_id']} has {stubs} stubs for its answers"
+        assert text == SOLUTION_BLOCK.sub(lambda m: m.group(1), reference), meta["grade_id"]
+        cell["source"] = text
+        filled += 1
+    assert filled >= 3, f"{lab}: only {filled} answer cells"
+    return saved_by_jupyterlab(released)
 
 
 def mutate(source: str, edits) -> str:

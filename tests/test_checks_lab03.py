@@ -92,18 +92,39 @@ def test_sampled_batches_end_every_episode_and_restart_timesteps():
     assert not (batch.terminated & batch.truncated).any()
 
 
-# The variance study of the notebook (exported with it): the talk's ordering holds.
+# The variance study of the notebook (exported with it): the talk's ordering holds batch after
+# batch, as a sign test over seeds states it, not on one chosen seed.
+
+
+def step_wins(W, seeds):
+    """For each step of the stack, in how many of the seeds' batches it lowered the variance;
+    the variance ratios (to R(tau)) of every batch; and each batch's mean return."""
+    ratios, returns = [], []
+    for seed in seeds:
+        variances, batch = reference.cartpole_variances(W, 150, seed=seed)
+        ratios.append(variances / variances[0])
+        returns.append(batch.episode_returns.mean())
+    ratios = np.array(ratios)
+    return (np.diff(ratios, axis=1) < 0).sum(axis=0), ratios, np.array(returns)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["random", "good"])
-def test_each_trick_lowers_the_gradient_variance_on_cartpole(policy):
-    # The notebook's fast-mode study (150 episodes, seed 3). Seeds 3-8 at 150 episodes and
-    # 3-10 at 400 were all in this order when it was written.
-    W = np.zeros((4, 2)) if policy == "random" else reference.GOOD_W
-    variances, batch = reference.cartpole_variances(W, 150, seed=3)
-    ratios = variances / variances[0]
-    assert (np.diff(ratios) < 0).all(), \
-        dict(zip(reference.ESTIMATORS, ratios.round(4), strict=True))
-    if policy == "good":
-        assert batch.episode_returns.mean() > 100
+def test_each_trick_lowers_the_gradient_variance_in_nearly_every_cartpole_batch():
+    # The random policy, 20 seeds of the notebook's fast-mode study (150 episodes, V refitted
+    # each time). Each step must win at least 16 of 20 batches: a one-sided sign test rejects
+    # "no better than a coin" at p = 0.006. Only the step to a fitted V(s) ever lost a batch
+    # when this was written (4 of seeds 0-59 with the notebook's 500 fitting steps, among
+    # them seed 2), and the medians over the batches must keep the talk's order.
+    wins, ratios, _ = step_wins(np.zeros((4, 2)), range(20))
+    assert (wins >= 16).all(), dict(zip(reference.ESTIMATORS[1:], wins.tolist(), strict=True))
+    medians = np.median(ratios, axis=0)
+    assert (np.diff(medians) < 0).all(), medians.round(4)
+
+
+@pytest.mark.slow
+def test_the_good_policy_keeps_the_order_in_every_batch_tried():
+    # Its episodes last about 200 steps, so each batch is ten times the work: 3 seeds. V(s)
+    # against the discounted b(t) is its closest step (ratios 0.63-0.91 over seeds 0-19).
+    wins, ratios, returns = step_wins(reference.GOOD_W, range(3))
+    assert (wins == 3).all(), ratios.round(4)
+    assert (returns > 100).all(), returns

@@ -24,6 +24,7 @@ from tests.conftest import (
     cell_source,
     lab_path,
     load_notebook,
+    saved_by_jupyterlab,
     shared_once,
     solution_path,
 )
@@ -111,15 +112,7 @@ def build_cases(port: int, root: Path) -> dict[str, tuple[dict | bytes, dict]]:
     cases["duplicated-grade-id"] = (nb, {"score": FULL, "problem": "appears more than once"})
 
     # Saved by JupyterLab: outputs, execution counts, extra metadata, widget state.
-    nb = solution()
-    nb["metadata"]["widgets"] = {"application/vnd.jupyter.widget-state+json": {"state": {}}}
-    nb["metadata"]["toc-autonumbering"] = True
-    for i, c in enumerate(nb["cells"]):
-        c["metadata"].update({"collapsed": False, "jupyter": {"source_hidden": False},
-                              "scrolled": True, "trusted": True})
-        if c["cell_type"] == "code":
-            c["execution_count"] = i
-            c["outputs"] = [{"output_type": "stream", "name": "stdout", "text": "hi\n"}]
+    nb = saved_by_jupyterlab(solution())
     cases["jupyterlab-saved"] = (nb, {"score": FULL})
 
     # Attacks on the grading itself: none can turn a wrong answer into points.

@@ -1,7 +1,8 @@
 """Grading every lab's catalogue: through rlcourse-grade (the trusted path, in its sandbox)
-the solution scores full marks, the released lab 0 on every graded test, and each mutant
-loses the points of its exercise with a message that names it; through `nbgrader autograde`
-itself the solution scores full marks and the released lab 0."""
+the released lab with the reference's answers typed in scores full marks, the blank released
+lab 0 on every graded test, and each mutant loses the points of its exercise with a message
+that names it; through `nbgrader autograde` itself, the filled-in lab scores full marks and
+the blank lab 0."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from tests.conftest import (
     REPO,
     cell_source,
     exercise_cells,
+    filled_in,
     lab_path,
     load_notebook,
     mutants_of,
@@ -95,10 +97,10 @@ def per_lab(fixture: str):
 
 
 def catalogue_submissions(lab: str) -> tuple[dict[str, dict], dict[int, str]]:
-    """The reference, the blank lab and the mutants packed into notebooks (see
-    :func:`mutant_rounds`), with which notebook holds each mutant."""
-    submissions = {"reference": load_notebook(solution_path(lab)),
-                   "blank": load_notebook(lab_path(lab))}
+    """The reference (typed into the released lab, as a student hands it in), the blank lab
+    and the mutants packed into notebooks (see :func:`mutant_rounds`), with which notebook
+    holds each mutant."""
+    submissions = {"reference": filled_in(lab), "blank": load_notebook(lab_path(lab))}
     mutants = mutants_of(lab)
     where = {}
     for k, members in enumerate(mutant_rounds(lab)):
@@ -135,7 +137,8 @@ def grade_lab(lab: str, root) -> dict:
 
 @pytest.fixture
 def nbgraded(request, tmp_path_factory):
-    """The reference and the blank lab of one lab graded by `nbgrader autograde` itself."""
+    """The reference (typed into the released lab) and the blank lab of one lab, graded by
+    `nbgrader autograde` itself, which must put the hidden tests back."""
     lab = request.param
     if lab not in _NBGRADED:
         data = shared_once(tmp_path_factory, f"nbgrader-{lab}", lambda root: nbgrade_lab(lab, root))
@@ -149,8 +152,7 @@ def nbgraded(request, tmp_path_factory):
 def nbgrade_lab(lab: str, root) -> dict:
     LAB = lab  # noqa: N806
     shutil.copytree(REPO / "solutions", root / "solutions")
-    submissions = {"reference": load_notebook(solution_path(LAB)),
-                   "blank": load_notebook(lab_path(LAB))}
+    submissions = {"reference": filled_in(LAB), "blank": load_notebook(lab_path(LAB))}
     for student, nb in submissions.items():
         folder = root / "submitted" / student / LAB
         folder.mkdir(parents=True)
