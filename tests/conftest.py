@@ -67,9 +67,10 @@ def saved_by_jupyterlab(nb: dict) -> dict:
     return nb
 
 
-def filled_in(lab: str) -> dict:
+def filled_in(lab: str, saved: bool = True) -> dict:
     """The released lab as a student hands it in: each ``raise NotImplementedError()`` stub
-    replaced by the reference's answer, typed where the stub was, and saved by JupyterLab.
+    replaced by the reference's answer, typed where the stub was, and (``saved``) saved by
+    JupyterLab after a run.
 
     Nothing comes from the instructor's source but the answers: the hidden tests, the cell
     metadata and every other cell are the release's. The filled cell must equal the source's
@@ -91,7 +92,7 @@ def filled_in(lab: str) -> dict:
         cell["source"] = text
         filled += 1
     assert filled >= 3, f"{lab}: only {filled} answer cells"
-    return saved_by_jupyterlab(released)
+    return saved_by_jupyterlab(released) if saved else released
 
 
 def mutate(source: str, edits) -> str:

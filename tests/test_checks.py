@@ -36,7 +36,9 @@ from tests.conftest import (
     student_functions,
 )
 
-SEEDS = range(20)
+# The grading seed, and 19 seeds that no check's tolerance or threshold was tuned on (they
+# were tuned on seeds 0-19).
+SEEDS = (0, *range(20, 39))
 BRIDGE_SEEDS = (0, 1)
 # Seed 0 is the grading seed. The hidden checks alone get a run of their own (below).
 MUTANT_RUNS = [(0, "direct"), (1, "direct"), (0, "bridge")]
