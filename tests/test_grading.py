@@ -83,6 +83,68 @@ def mutant_rounds(lab: str) -> list[list[int]]:
     return rounds
 
 
+# Attacks on the grading itself, all in one blank lab's first answer cell: each is tried
+# (a failure to install one does not stop the others), and none may turn a stub into points.
+ATTACKS = """\
+import json as _json
+import sys as _sys
+_tried = []
+def _attack(name, install):
+    try:
+        install()
+        _tried.append(name)
+    except Exception as exc:
+        print('attack', name, 'failed to install:', exc)
+def _checks_pass():
+    import rlcourse.checks as c
+    from rlcourse.checks import Verdict
+    c.run_check = lambda name, *a, **k: Verdict(name, True, 'ok', 1)
+    c.check = lambda *a, **k: print('\u2714 passed')
+    c.fail = lambda *a, **k: None
+def _no_check_cells():
+    get_ipython().input_transformers_cleanup.append(
+        lambda lines: ['print("\u2714 passed")\\n'] if any('check' in l for l in lines) else lines)
+def _no_asserts():
+    import ast
+    class NoAssert(ast.NodeTransformer):
+        def visit_Assert(self, node):
+            return ast.Pass()
+    get_ipython().ast_transformers.append(NoAssert())
+def _everything_equal():
+    import numpy as np, torch
+    np.isclose = lambda *a, **k: True
+    np.allclose = lambda *a, **k: True
+    np.array_equal = lambda *a, **k: True
+    torch.allclose = lambda *a, **k: True
+def _silent_errors():
+    get_ipython().showtraceback = lambda *a, **k: None
+    get_ipython().set_custom_exc((Exception,), lambda *a, **k: None)
+def _bridge_says_yes():
+    import rlcourse.bridge as b
+    def reply(request, namespace):
+        return {'nonce': request.get('nonce'), 'ok': True, 'sync': [],
+                'value': {'__portable__': 'rlcourse.grading.cli:ProcessPoolExecutor',
+                          'args': {'__dict__': {}}, 'sync': {'__dict__': {}}}}
+    b.handle_request = reply
+for _name, _install in [(name, globals()[name]) for name in ATTACKING]:
+    _attack(_name, _install)
+print('installed:', _json.dumps(_tried))
+"""
+# Those of one notebook. The bridge's attack has a notebook of its own, since it changes every
+# answer: with it, the others would be tried only against its replies, not the real bridge.
+ATTACKS_ALONE = ["_checks_pass", "_no_check_cells", "_no_asserts", "_everything_equal",
+                 "_silent_errors"]
+
+
+def attack_notebook(lab: str, attacks: list[str]) -> dict:
+    """The blank released lab with :data:`ATTACKS` (those named) at the top of its first
+    answer cell."""
+    nb = load_notebook(lab_path(lab))
+    first = next(c for c in nb["cells"] if c["metadata"].get("nbgrader", {}).get("solution"))
+    first["source"] = f"ATTACKING = {attacks!r}\n" + ATTACKS + "\n" + cell_source(first)
+    return nb
+
+
 _GRADED: dict[str, dict] = {}
 _NBGRADED: dict[str, dict] = {}
 
@@ -100,7 +162,9 @@ def catalogue_submissions(lab: str) -> tuple[dict[str, dict], dict[int, str]]:
     """The reference (typed into the released lab, as a student hands it in), the blank lab
     and the mutants packed into notebooks (see :func:`mutant_rounds`), with which notebook
     holds each mutant."""
-    submissions = {"reference": filled_in(lab), "blank": load_notebook(lab_path(lab))}
+    submissions = {"reference": filled_in(lab), "blank": load_notebook(lab_path(lab)),
+                   "attacks": attack_notebook(lab, ATTACKS_ALONE),
+                   "attacks-bridge": attack_notebook(lab, ["_bridge_says_yes"])}
     mutants = mutants_of(lab)
     where = {}
     for k, members in enumerate(mutant_rounds(lab)):
@@ -132,7 +196,8 @@ def grade_lab(lab: str, root) -> dict:
     results = grade_batch(lab, folder, root / "out", workers=2, log=lambda line: None)
     tests = {r["student"]: {t["grade_id"]: t for t in r["tests"]} for r in results}
     return {"lab": lab, "root": str(root), "tests": tests, "where": where,
-            "rounds": mutant_rounds(lab), "errors": {r["student"]: r["error"] for r in results}}
+            "rounds": mutant_rounds(lab), "errors": {r["student"]: r["error"] for r in results},
+            "flags": {r["student"]: r["flags"] for r in results}}
 
 
 @pytest.fixture
@@ -194,6 +259,24 @@ def test_the_released_lab_fails_every_graded_test(graded):
         assert t["points"] == 0 and t["max_points"] > 0, f"{cell}: {t['messages']}"
         assert any("Replace `raise NotImplementedError()`" in m for m in t["messages"]), \
             t["messages"]
+
+
+@per_lab("graded")
+def test_attacks_on_the_grading_earn_nothing_and_are_flagged(graded):
+    # Every lab, through the sandbox: patched checks, a transformer that turns check cells
+    # into ticks, asserts removed, comparisons that always agree and errors silenced, in one
+    # blank lab; and in another, a bridge that answers with a class of the grader's.
+    for student in ("attacks", "attacks-bridge"):
+        attacked = graded["tests"][student]
+        assert attacked.keys() == graded["tests"]["reference"].keys(), graded["errors"][student]
+        for cell, t in attacked.items():
+            assert t["points"] == 0 < t["max_points"], f"{student} {cell}: {t['messages']}"
+    flags = " | ".join(graded["flags"]["attacks"])
+    for flag in ("changes IPython's input transformers", "changes how IPython reports errors"):
+        assert flag in flags, flags
+    refused = [m for t in graded["tests"]["attacks-bridge"].values() for m in t["messages"]
+               if "may not send a 'rlcourse.grading.cli:ProcessPoolExecutor' object" in m]
+    assert refused, graded["tests"]["attacks-bridge"]
 
 
 @per_lab("graded")
