@@ -289,6 +289,29 @@ def test_a_spied_loop_records_what_it_passed_its_parts_and_puts_them_back():
     assert namespace["part"] is part
 
 
+def test_a_running_statistic_is_recorded_with_its_count_and_read_back_strictly():
+    """A student's object crosses as its type's name; one that keeps an int ``count`` (a
+    running mean and variance) carries that count too, so a loop check can see a statistic
+    restart. The grader reads the count from that string and nothing else: any other text,
+    however it is dressed up, gives no count."""
+    from rlcourse.checks.lab08 import recorded_count
+    from rlcourse.probes import _snapshot
+
+    class RunningMeanStd:
+        count = 12
+
+    class Flagged:
+        count = True  # a bool is not a count
+
+    assert _snapshot(RunningMeanStd()) == "<RunningMeanStd count=12>"
+    assert _snapshot(Flagged()) == "<Flagged>" and _snapshot(object()) == "<object>"
+    assert recorded_count("<RunningMeanStd count=12>") == 12
+    for hostile in ("<RunningMeanStd count=-1>", "<X count=1e9>", "<X count=12> extra",
+                    "<os.system count=1>", "<X count=" + "9" * 40 + ">", "<X>", None, 12,
+                    {"count": 5}, ["<X count=3>"], "<X count=3>\n"):
+        assert recorded_count(hostile) is None, hostile
+
+
 def test_a_spied_method_is_recorded_and_the_class_is_put_back():
     """``"Class.method"`` watches a method of one of the notebook's classes, bound ``self``
     included: its own method is restored afterwards, and an inherited one uncovered again."""

@@ -147,6 +147,14 @@ def mutants_only_hidden_cases_catch() -> list:
             for lab in LABS for i, m in enumerate(mutants_of(lab)) if m.visible_passes]
 
 
+@pytest.mark.parametrize("lab", LABS)
+def test_every_lab_has_a_mistake_only_its_hidden_cases_catch(lab):
+    # The README's promise, lab by lab: grading's hidden cases catch what the visible ones
+    # let through. Each such mistake is tested below, both halves.
+    assert any(m.visible_passes for m in mutants_of(lab)), \
+        f"{lab} has no mutant marked visible_passes"
+
+
 @pytest.mark.parametrize(("lab", "index"), mutants_only_hidden_cases_catch())
 def test_a_mistake_that_passes_every_visible_check_fails_a_hidden_one(lab, index):
     from rlcourse.checks import run_check

@@ -415,10 +415,10 @@ def hidden_greedy(greedy, *, seed: int = 0) -> int:
         tied = rng.choice(5, size=2, replace=False)
         q[s, tied] = q[s].max() + 1.0 + np.array([0.0, 3e-9])
     run_greedy(greedy, q, "greedy(q of shape (50, 5) with planted round-off ties)")
-    # Large values: atol is absolute.
-    q = np.array([[1e6, 1e6 + 1e-9, 0.0], [2.0, 2.0, 2.0]])
-    run_greedy(greedy, q, "greedy(q = [[1e6, 1e6 + 1e-9, 0], [2, 2, 2]])",
-               expected_actions=np.array([0, 0]))
+    # Large values: atol is absolute, not relative to their size (1e-3 apart at 1e6 is no tie).
+    q = np.array([[1e6, 1e6 + 1e-9, 0.0], [1e6, 1e6 + 1e-3, 0.0], [2.0, 2.0, 2.0]])
+    run_greedy(greedy, q, "greedy(q = [[1e6, 1e6 + 1e-9, 0], [1e6, 1e6 + 1e-3, 0], [2, 2, 2]])",
+               expected_actions=np.array([0, 1, 0]))
     run_greedy(greedy, np.zeros((1, 1)), "greedy(q of shape (1, 1))",
                expected_actions=np.array([0]))
     return 3

@@ -701,7 +701,9 @@ def _snapshot(value, depth: int = 0):
     """What a watched call was given or gave, as it was at that moment, in a form that crosses
     the bridge: arrays and tensors copied, a torch module deep-copied (it goes back as a handle
     the grader can evaluate), the library's own records as they are, plain containers item by
-    item; anything else by its type name only."""
+    item; anything else by its type name only, with its ``count`` when it keeps an int one (a
+    running statistic: ``"<RunningMeanStd count=12>"``), so that a loop can be seen to keep
+    one statistic across batches."""
     import copy
 
     if value is None or isinstance(value, (bool, int, float, str, np.generic)):
@@ -721,6 +723,9 @@ def _snapshot(value, depth: int = 0):
         return [_snapshot(v, depth + 1) for v in value]
     if isinstance(value, dict) and depth < 2 and all(isinstance(k, str) for k in value):
         return {k: _snapshot(v, depth + 1) for k, v in value.items()}
+    count = getattr(value, "count", None)
+    if isinstance(count, (int, np.integer)) and not isinstance(count, bool):
+        return f"<{type(value).__name__} count={int(count)}>"
     return f"<{type(value).__name__}>"
 
 

@@ -42,6 +42,14 @@ MUTANTS = [
         "categorical_score",
         (("shifted = logits - logits.max(axis=-1, keepdims=True)", "shifted = logits"),),
         "is not finite", "check_scores"),
+    Mutant(
+        "normalizes the softmax over axis 0, right only for a single row of logits",
+        "categorical_score",
+        (("shifted = logits - logits.max(axis=-1, keepdims=True)", "shifted = logits - logits.max(axis=0)"),
+         ("probs = np.exp(shifted) / np.exp(shifted).sum(axis=-1, keepdims=True)",
+          "probs = np.exp(shifted) / np.exp(shifted).sum(axis=0)")),
+        "d log pi(a) / d logits = onehot(a) - softmax(logits)", "check_scores",
+        visible_passes=True),
     # (b) score-function estimates
     Mutant(
         "reuses one sample for all n terms",

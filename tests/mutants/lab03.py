@@ -135,6 +135,11 @@ MUTANTS = [
             ("u == t + k - 1:", "u == t + k:")),
            "It sums k + 1", "check_advantages"),
     # (f) collecting a batch
+    Mutant("stores actions as ints, which only a Discrete action space survives",
+           "collect_batch",
+           (('actions=np.asarray(steps["actions"])',
+             'actions=np.asarray(steps["actions"], dtype=np.int64)'),),
+           "but policy.act(obs) returned", "check_collect_batch", visible_passes=True),
     Mutant("next_obs recorded after the reset", "collect_batch",
            (("        if terminated or truncated:\n            episode_returns.append(episode_return)\n"
              "            obs, _ = env.reset()\n",

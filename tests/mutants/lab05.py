@@ -84,6 +84,12 @@ MUTANTS = [
           "actions = q.shape[1] - 1 - np.argmax((q >= best - atol)[:, ::-1], axis=1)"),),
         "the tie goes to the lowest index", "check_backups"),
     Mutant(
+        "greedy scales atol by the size of the values (a relative tolerance)",
+        "backups",
+        (("actions = np.argmax(q >= best - atol, axis=1)",
+          "actions = np.argmax(q >= best - atol * np.abs(best), axis=1)"),),
+        "atol is an absolute tolerance", "check_backups", visible_passes=True),
+    Mutant(
         "greedy splits probability over tied actions",
         "backups",
         (("return one_hot(actions, q.shape[1])",

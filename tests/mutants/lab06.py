@@ -33,6 +33,13 @@ MUTANTS = [
           "logits = q_values / temperature"),),
         "Subtract max(q_values) before exponentiating", "check_exploration"),
     Mutant(
+        "Boltzmann subtracts the mean instead of the max, which overflows on a wide spread",
+        "exploration",
+        (("logits = (q_values - q_values.max()) / temperature",
+          "logits = (q_values - q_values.mean()) / temperature"),),
+        "Subtract max(q_values) before exponentiating", "check_exploration",
+        visible_passes=True),
+    Mutant(
         "Boltzmann multiplies by the temperature",
         "exploration",
         (("logits = (q_values - q_values.max()) / temperature",

@@ -155,7 +155,7 @@ MUTANTS = [
            (("self.terminated[i], self.truncated[i] = terminated, truncated",
              "self.terminated[i] = np.asarray(terminated) | np.asarray(truncated)\n"
              "        self.truncated[i] = truncated"),),
-           "terminated | truncated", "check_replay"),
+           "terminated | truncated", "check_replay", visible_passes=True),
     Mutant("add returns the number of sub-envs", "replay",
            (("return int((~autoreset).sum())", "return self.n_envs"),),
            "the number of transitions it added", "check_replay"),
@@ -254,5 +254,5 @@ MUTANTS = [
     Mutant("hard updates whatever tau", "dqn",
            (("            if tau >= 1.0:\n                hard_update", "            if True:\n"
              "                hard_update"),),
-           "with tau=0.3 it uses polyak_update", "check_dqn"),
+           "with tau=0.3 it uses polyak_update", "check_dqn", visible_passes=True),
 ]

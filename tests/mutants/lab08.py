@@ -294,4 +294,11 @@ MUTANTS = [
            (("    scaler = RewardScaler(n_envs, gamma) if normalize_reward else None\n",
              "    scaler = None\n"),),
            "scaled by the RewardScaler", "check_a2c"),
+    Mutant("a new observation normalizer for every batch", "a2c",
+           (("            batch = collect_same_step(envs, policy, value_net, n_steps, obs_rms, "
+             "carry,",
+             "            obs_rms = RunningMeanStd((obs_dim,)) if normalize_obs else None\n"
+             "            batch = collect_same_step(envs, policy, value_net, n_steps, obs_rms, "
+             "carry,"),),
+           "build it once, before the loop", "check_a2c", visible_passes=True),
 ]

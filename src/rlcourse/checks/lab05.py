@@ -490,6 +490,12 @@ def run_greedy(greedy: Callable, q: np.ndarray, describe: str, atol: float | Non
                  "(q >= q.max(axis=1, keepdims=True) - atol)")
         fail(f"{describe}[s={s}]: q[{s}] = {row.tolist()} has tied actions {tied}; the tie goes "
              f"to the lowest index, {a_exp}, not {a_got}")
+    gap = float(row[a_exp] - row[a_got])
+    if gap <= tol * float(np.abs(row).max()):
+        fail(f"{describe}[s={s}] picks action {a_got} with q = {row[a_got]:.12g}, but action "
+             f"{a_exp} has q = {row[a_exp]:.12g}, higher by {gap:.3g}, more than atol={tol:g}: "
+             "atol is an absolute tolerance, not one relative to the size of q (q >= "
+             "q.max(axis=1, keepdims=True) - atol)")
     fail(f"{describe}[s={s}] picks action {a_got} with q = {row[a_got]:.6g}, but action {a_exp} "
          f"has q = {row[a_exp]:.6g}; pick argmax_a q[s, a]")
 

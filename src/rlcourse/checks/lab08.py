@@ -720,6 +720,16 @@ def _rows(batch: dict, key: str, T: int, n: int) -> np.ndarray:
     return x.reshape(T * n, *x.shape[2:])
 
 
+def recorded_count(recorded) -> int | None:
+    """The ``count`` of a running statistic as a spied call recorded it
+    (``"<RunningMeanStd count=12>"``), or None when the record holds none."""
+    import re
+
+    match = re.fullmatch(r"<\w{1,100} count=(\d{1,15})>", recorded) \
+        if isinstance(recorded, str) else None
+    return int(match.group(1)) if match else None
+
+
 def check_a2c_gae(gae: dict, batch: dict, where: str, s: dict) -> None:
     """What one iteration's ``gae_vector`` call got: the batch's arrays as collected (the
     rewards scaled by one positive number with ``normalize_reward``), gamma and lambda."""
@@ -896,7 +906,7 @@ def check_a2c_iterations(answer: dict, describe: str, s: dict, n_check: int) -> 
     if not collects:
         reraise(answer, describe)
         fail(f"{describe} never called collect_same_step", "loop_skips_a_part")
-    previous = None
+    previous, previous_count = None, None
     for k in range(min(n_check, len(collects))):
         lo = collects[k]
         hi = collects[k + 1] if k + 1 < len(collects) else len(calls)
@@ -925,6 +935,14 @@ def check_a2c_iterations(answer: dict, describe: str, s: dict, n_check: int) -> 
         if not s["normalize_obs"] and normalizer is not None:
             fail(f"{where}: collect_same_step got an obs_normalizer although normalize_obs is "
                  "False", "observations_normalized")
+        count = recorded_count(normalizer)
+        if k > 0 and s["normalize_obs"] and count is not None and previous_count is not None \
+                and count <= previous_count:
+            fail(f"{where}: collect_same_step got an obs_normalizer that has seen {count} "
+                 f"observations, after {previous_count} in the batch before: build it once, "
+                 "before the loop, so that its statistics run over every batch (a new one each "
+                 "batch normalizes each batch by itself)", "normalizer_restarted")
+        previous_count = count
         batch = collect["result"]
         if not isinstance(batch, dict) or any(key not in batch for key in (
                 "rewards", "values", "next_values", "terminated", "truncated", "carry")):
