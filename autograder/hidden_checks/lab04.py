@@ -441,7 +441,15 @@ def hidden_collect_vector(collect_vector, *, seed: int = 0) -> int:
     run_collect_vector(collect_vector, collect_scripts(1, seed)[:1], False, 1, 1501 + seed,
                        "collect_vector(SyncVectorEnv of 1 scripted env, policy, value_net, "
                        "n_steps=1)")
-    return 2
+    # A second call continued through the first one's carry: sub-env 0 ended on the first
+    # call's last step (its first row here is an autoreset), sub-env 1's episode spans both.
+    scripts = [[(4, "terminated"), (3, "truncated"), (5, "terminated")],
+               [(6, "both"), (2, "truncated")],
+               [(2, "truncated"), (1, "terminated"), (9, "terminated")]]
+    run_collect_vector(collect_vector, scripts, seed % 2 == 0, 5, 1502 + seed,
+                       "collect_vector(SyncVectorEnv of 3 scripted envs, policy, value_net, "
+                       "n_steps=5, carry=the carry of a first call of 4 steps)", before=4)
+    return 3
 
 
 @register("lab04.ppo", hidden=True)

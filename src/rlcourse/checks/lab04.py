@@ -1024,12 +1024,21 @@ def collect_scripts(n_steps: int, seed: int) -> list:
 
 
 def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int, seed: int,
-                       describe: str) -> None:
-    """``collect_vector`` on scripted envs, replayed call by call from what the envs saw."""
+                       describe: str, before: int = 0) -> None:
+    """``collect_vector`` on scripted envs, replayed call by call from what the envs saw.
+
+    With ``before > 0``, a first call collects ``before`` steps and the batch checked is a
+    second call's, continued from the first one's ``carry``: a sub-env that ended on the first
+    call's last step starts the second with an autoreset, and an episode that spans both calls
+    counts its rewards from both."""
     torch = _torch()
-    answer = call(in_kernel(VectorRollout(fn, scripts, discrete, n_steps, seed)).run,
-                  describe=describe)
-    batch, events = answer["result"], answer["events"]
+    answer = call(in_kernel(VectorRollout(fn, scripts, discrete, n_steps, seed,
+                                          before=before)).run, describe=describe)
+    batch, every_event = answer["result"], answer["events"]
+    if len(every_event) != before + n_steps:
+        fail(f"{describe} called envs.step {len(every_event)} times over its calls; each call "
+             "makes n_steps calls, autoreset calls included", "wrong_number_of_steps")
+    events = every_event[before:]
     if not isinstance(batch, dict):
         fail(f"{describe} returned a {type(batch).__name__}; return a dict of arrays",
              "not_a_dict")
@@ -1063,12 +1072,12 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
                            (8,), seed)
     value_net = course_value(3, (8,), seed)
     first = np.stack([ScriptedEnv(i, scripts[i], discrete).observe(0, 0) for i in range(n)])
-    before = first
+    current = np.asarray(every_event[before - 1]["obs"]) if before else first
     for t, event in enumerate(events):
         where = f"{describe}, call {t} of envs.step"
         resetting = np.asarray(event["resetting"], dtype=bool)
-        if not np.allclose(obs[t], before, atol=1e-6):
-            i = int(np.argwhere(~np.isclose(obs[t], before, atol=1e-6).all(-1))[0][0])
+        if not np.allclose(obs[t], current, atol=1e-6):
+            i = int(np.argwhere(~np.isclose(obs[t], current, atol=1e-6).all(-1))[0][0])
             fail(f"{where}: batch['obs'][{t}, {i}] is not the observation sub-env {i} was in"
                  " (the one envs.reset or the previous envs.step returned)", "obs_not_current")
         sent = np.asarray(event["actions"], dtype=np.float64)
@@ -1114,7 +1123,7 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
                 fail(f"{where}: batch[{name!r}][{t}, {i}] is {got[i]}, envs.step returned "
                      f"{want[i]}" + (": keep terminated and truncated apart, as step returns "
                                      "them" if name != "rewards" else ""), f"{name}_not_the_envs")
-        before = np.asarray(event["obs"])
+        current = np.asarray(event["obs"])
     # What the networks say: logp_old, values and next values.
     with torch.no_grad():
         flat_obs = torch.tensor(obs.reshape(T * n, 3), dtype=torch.float32)
@@ -1136,18 +1145,24 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
             fail(f"{describe}: batch[{name!r}][{t}, {i}] is {got[t, i]:.6g}; expected {what}, "
                  f"{want[t, i]:.6g}", f"{name}_wrong")
     # Episodes that ended, in order, with the rewards of their real steps only.
+    # An episode that began in the first call counts that call's rewards too.
     want_returns, want_lengths, sub_env, after_reset = [], [], [], []
     running, length = np.zeros(n), np.zeros(n, dtype=int)
-    for event in events:
+    ended_before: set[int] = set()
+    for k, event in enumerate(every_event):
         live = ~np.asarray(event["resetting"], dtype=bool)
         running += np.where(live, event["rewards"], 0.0)
         length += live
         for i in np.flatnonzero(live & (np.asarray(event["terminated"]) |
                                         np.asarray(event["truncated"]))):
-            want_returns.append(running[i])
-            want_lengths.append(length[i])
-            after_reset.append(i in sub_env)   # began with an autoreset call, not envs.reset
-            sub_env.append(i)
+            if k >= before:
+                want_returns.append(running[i])
+                want_lengths.append(length[i])
+                # began with an autoreset call, not envs.reset
+                after_reset.append(i in sub_env or i in ended_before)
+                sub_env.append(i)
+            else:
+                ended_before.add(int(i))
             running[i], length[i] = 0.0, 0
     got_returns = np.asarray(batch["episode_returns"], dtype=np.float64).ravel()
     got_lengths = np.asarray(batch["episode_lengths"], dtype=np.int64).ravel()
