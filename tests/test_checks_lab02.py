@@ -48,8 +48,14 @@ def monte_carlo_gradient(f, mean, log_std, n=400_000, seed=0):
                                Cosine([1.5, 0.7])], ids=["linear", "quadratic", "cosine"])
 def test_closed_form_gradients_agree_with_autograd_on_many_samples(f):
     mean, log_std = np.array([0.4, -0.2]), np.array([-0.3, 0.2])
-    np.testing.assert_allclose(monte_carlo_gradient(f, mean, log_std),
-                               f.exact_gradient(mean, log_std), atol=0.02)
+    exact = f.exact_gradient(mean, log_std)
+    np.testing.assert_allclose(monte_carlo_gradient(f, mean, log_std), exact, atol=0.02)
+    if isinstance(f, Linear):
+        # E[w.x + b] = w.mean + b: exactly w for the mean and exactly 0 for log_std, where the
+        # Monte-Carlo band alone would let any formula returning 0 pass.
+        np.testing.assert_allclose(exact, np.r_[1.0, -2.0, 0.0, 0.0], atol=1e-12)
+    else:  # the log-std half is tested by the band above only if it is far from 0
+        assert (np.abs(exact[2:]) > 0.1).all(), exact
 
 
 def test_step_gradient_of_the_tail_probability_is_the_density_at_the_threshold():

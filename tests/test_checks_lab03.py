@@ -66,7 +66,8 @@ def test_eta_and_visitation_match_monte_carlo_on_the_tiny_mdp():
     eta, _ = exact_policy_gradient(mdp, logits)
     batch = sample_episodes(mdp, logits, 40_000, np.random.default_rng(0))
     se = batch.episode_returns.std() / np.sqrt(40_000)
-    assert abs(batch.episode_returns.mean() - eta) < 5 * se
+    # 4 standard errors (docs/adding-a-lab.md): 0.14 on eta = -4.57; the gap was 1.9 SE.
+    assert abs(batch.episode_returns.mean() - eta) < 4 * se
     visits = np.bincount(batch.obs, minlength=4) / 40_000
     np.testing.assert_allclose(visits, state_visitation(mdp, logits), atol=0.05)
     v, q = policy_values(mdp, logits)

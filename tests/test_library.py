@@ -244,3 +244,82 @@ def test_episode_logs_become_curves_and_a_sample_efficiency():
     # The 10 returns ending at episode 15 (index 14) are the first to average >= 475.
     assert steps_to(ends, returns) == ends[14]
     assert steps_to(ends, [100.0] * 17) is None and steps_to(ends[:3], returns[:3]) is None
+
+
+def test_make_export_writes_what_is_committed_and_follows_a_changed_notebook(tmp_path):
+    """`make export`'s first command, run on a copy of the checkout: unchanged notebooks give
+    the committed reference modules byte for byte; a changed answer cell changes its module;
+    the target runs exactly the two commands whose --check forms the suite relies on."""
+    import shutil
+    import subprocess
+    import sys
+
+    copy = tmp_path / "checkout"
+    for part in ("solutions", "src"):
+        shutil.copytree(REPO / part, copy / part, ignore=shutil.ignore_patterns("__pycache__"))
+    reference_dir = copy / "src" / "rlcourse" / "reference"
+    before = {p.name: p.read_bytes() for p in reference_dir.glob("lab*.py")}
+    run = [sys.executable, "-m", "rlcourse.export", "--root", str(copy)]
+    subprocess.run(run, check=True, capture_output=True, timeout=600)
+    after = {p.name: p.read_bytes() for p in reference_dir.glob("lab*.py")}
+    assert after == before and len(before) >= 8
+    notebook = copy / "solutions" / "lab05_bellman" / "lab05_bellman.ipynb"
+    text = notebook.read_text()
+    assert text.count("return q - v_from_q(q, pi)[:, None]") == 1
+    notebook.write_text(text.replace("return q - v_from_q(q, pi)[:, None]",
+                                     "return q - v_from_q(q, pi)[:, None]  # changed"))
+    subprocess.run(run, check=True, capture_output=True, timeout=600)
+    changed = (reference_dir / "lab05_bellman.py").read_text()
+    assert "return q - v_from_q(q, pi)[:, None]  # changed" in changed
+    dry = subprocess.run(["make", "-n", "--no-print-directory", "-o", ".venv/.rlcourse-installed",
+                          "export"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert dry.stdout.split("\n")[:2] == [".venv/bin/python -m rlcourse.export",
+                                          ".venv/bin/python -m rlcourse.checks.oracles"], dry.stdout
+    for module in ("rlcourse.export", "rlcourse.checks.oracles"):
+        checked = subprocess.run([sys.executable, "-m", module, "--check"], cwd=REPO,
+                                 capture_output=True, text=True, timeout=600)
+        assert checked.returncode == 0, checked.stdout[-2000:] + checked.stderr[-2000:]
+
+
+def test_make_clean_removes_builds_and_caches_and_keeps_work_and_the_course(tmp_path):
+    import shutil
+    import subprocess
+
+    shutil.copy(REPO / "Makefile", tmp_path / "Makefile")
+    for folder in ("build/site", ".pytest_cache", "work/lab01_mdps", "solutions", "labs"):
+        (tmp_path / folder).mkdir(parents=True)
+    for path in ("build/site/index.html", "gradebook.db", "work/lab01_mdps/lab01_mdps.ipynb",
+                 "solutions/x.ipynb", "labs/x.ipynb"):
+        (tmp_path / path).write_text("x")
+    subprocess.run(["make", "--no-print-directory", "clean"], cwd=tmp_path, check=True,
+                   capture_output=True, timeout=60)
+    assert not (tmp_path / "build").exists() and not (tmp_path / ".pytest_cache").exists()
+    assert not (tmp_path / "gradebook.db").exists()
+    for kept in ("work/lab01_mdps/lab01_mdps.ipynb", "solutions/x.ipynb", "labs/x.ipynb"):
+        assert (tmp_path / kept).read_text() == "x", kept
+
+
+def test_make_refuses_a_python_that_is_not_3_11_and_says_which_to_use(tmp_path):
+    """The venv's first step: a python3 that reports 3.10 stops make before anything is
+    installed, with the version it found and the command to run instead."""
+    import shutil
+    import subprocess
+    import sys
+
+    shutil.copy(REPO / "Makefile", tmp_path / "Makefile")
+    for name in ("requirements.txt", "pyproject.toml"):
+        shutil.copy(REPO / name, tmp_path / name)
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import sys\nsys.version_info = (3, 10, 14, 'final', 0)\n")
+    fake = tmp_path / "python3.10"
+    fake.write_text(f"#!/bin/sh\nPYTHONPATH={site} exec {sys.executable} \"$@\"\n")
+    fake.chmod(0o755)
+    result = subprocess.run(["make", "--no-print-directory", f"PYTHON={fake}", "VENV=venv",
+                             "setup"], cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert result.returncode != 0
+    assert "Python 3.11 is required" in result.stderr and "is 3.10" in result.stderr, \
+        result.stdout[-2000:] + result.stderr[-2000:]
+    assert "make PYTHON=python3.11" in result.stderr
+    assert not (tmp_path / "venv").exists(), "a venv was made before the version was checked"

@@ -40,6 +40,24 @@ def fill_tmp():
 def stub_check():
     from rlcourse.checks import check
     check("lab03.gae", None)
+def tmp_strays():
+    # Everything under /tmp that is neither what the kernel wrote nor on the way to a folder
+    # bound into it: a checkout under /tmp must not bring its neighbours along.
+    bound, hidden = %(bound)r, %(hidden)r
+    strays, stack = [], ["/tmp/" + e for e in os.listdir("/tmp") if e not in ("x", "big")]
+    while stack:
+        path = stack.pop()
+        if path in bound:
+            continue
+        if path in hidden:  # hidden by an empty mount: its name shows, nothing in it
+            if os.path.isdir(path) and os.listdir(path):
+                strays.append(path + " (hidden, but not empty)")
+            continue
+        if not any(b.startswith(path + "/") for b in bound):
+            strays.append(path)
+        elif os.path.isdir(path) and not os.path.islink(path):
+            stack.extend(path + "/" + child for child in os.listdir(path))
+    return sorted(strays)
 report = {
   "solutions": sorted(os.listdir(%(repo)r + "/solutions")) if os.path.isdir(%(repo)r + "/solutions") else None,
   "hidden_checks": can(lambda: read(%(repo)r + "/autograder/hidden_checks/lab01.py")),
@@ -66,6 +84,7 @@ report = {
   "loopback": can(loopback),
   "uid": os.getuid(),
   "tmp": os.listdir("/tmp"),
+  "tmp_strays": tmp_strays(),
   "env": dict(os.environ),
 }
 print("REPORT" + json.dumps(report))
@@ -93,8 +112,13 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     listener = socket.socket()
     listener.bind(("127.0.0.1", 0))
     listener.listen(8)
+    import rlcourse
+
+    bound = [tmp_path / "work", Path(sys.prefix), Path(rlcourse.__file__).parents[1]]
     values = {"repo": str(REPO), "elsewhere": str(elsewhere), "sockets": str(tmp_path / "work"),
-              "port": listener.getsockname()[1]}
+              "port": listener.getsockname()[1],
+              "bound": ["/tmp/work", *(str(p.resolve()) for p in bound)],
+              "hidden": [str(Path(p).resolve()) for p in hidden]}
     try:
         # The probe can fail: its loopback test, run outside the sandbox, reaches the listener.
         probe = PROBE % values
@@ -131,14 +155,11 @@ def test_the_kernel_sees_only_what_it_needs(tmp_path, monkeypatch):
     assert not report["fill_tmp"], "the kernel's /tmp has no size limit"
     # /tmp is private: only what the kernel wrote, its working folder, and the way to what is
     # bound back (its socket folder; the package and the venv when they live under /tmp).
-    import sys
-
-    import rlcourse
-
-    bound = [tmp_path / "work", Path(sys.prefix), Path(rlcourse.__file__).parents[1]]
     ways = {p.resolve().relative_to("/tmp").parts[0] for p in bound
             if str(p.resolve()).startswith("/tmp/")}
     assert set(report["tmp"]) <= {"x", "big", "work", *ways}, report["tmp"]
+    # And under those ways, nothing but the way itself (the audit's /tmp-checkout loophole).
+    assert report["tmp_strays"] == [], report["tmp_strays"]
     assert not report["internet"] and not report["loopback"]
     assert report["uid"] != 0
     assert "GRADER_SECRET" not in report["env"]
