@@ -90,3 +90,20 @@ def test_a_link_to_the_solution_is_refused(bundle, tmp_path):
     results = run_autograder(bundle, tmp_path, None, link=target)
     assert results["score"] == 0.0
     assert "symbolic link" in results["output"] + json.dumps(results["tests"])
+
+
+def test_setup_sh_parses_and_installs_the_venv_as_make_setup_does():
+    """Gradescope runs setup.sh once on its own Ubuntu image, which cannot run here: its bash
+    must parse, and its pip steps must be the Makefile's, so that the image holds what
+    `make setup` (and so the whole suite) installs."""
+    import re
+    import subprocess
+
+    script = REPO / "autograder" / "gradescope" / "setup.sh"
+    assert subprocess.run(["bash", "-n", str(script)], capture_output=True).returncode == 0
+    pip = re.compile(r"-m pip install --quiet (.+)")
+    ours = [m.group(1).strip() for m in pip.finditer(script.read_text())]
+    makefile = (REPO / "Makefile").read_text()
+    make = [m.group(1).strip() for m in pip.finditer(
+        makefile.replace("$(PIP) install --quiet", "-m pip install --quiet"))]
+    assert ours == make[:3] and len(ours) == 3, (ours, make)

@@ -12,6 +12,7 @@ if ! command -v python3.11 >/dev/null; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq python3.11 python3.11-venv >/dev/null
 fi
 python3.11 -m venv .venv
-.venv/bin/python -m pip install --quiet --upgrade pip
+# The same three steps as the Makefile's venv, so the image is built as `make setup` builds.
+.venv/bin/python -m pip install --quiet --upgrade "pip>=24" "setuptools>=68" wheel
 .venv/bin/python -m pip install --quiet -r requirements.txt
-.venv/bin/python -m pip install --quiet --no-deps -e .
+.venv/bin/python -m pip install --quiet --no-deps --no-build-isolation -e .
