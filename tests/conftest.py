@@ -266,19 +266,25 @@ def exercise_cells(lab: str) -> dict[str, frozenset[str]]:
     """``{graded test cell: the answer cells its checks reach}``, read from the notebook.
 
     The checks of a test cell take some of the student's definitions; those live in answer
-    cells, which may call definitions of other answer cells, and so on. A mistake in any of
-    these cells can cost that test cell its points.
+    cells, which may call definitions of other answer cells, directly or through the given
+    code of the notebook's other cells (lab 04's given ``mean_kl`` calls the student's
+    ``kl_categorical``), and so on. A mistake in any of these cells can cost that test cell
+    its points.
     """
     import ast
 
-    answers = {gid: cell_source(c) for gid, c in cells_by_grade_id(solution_path(lab)).items()
-               if c["metadata"]["nbgrader"].get("solution")}
-    defined = {node.name: gid for gid, source in answers.items()
-               for node in ast.parse(source).body
+    cells = {}
+    for index, cell in enumerate(load_notebook(solution_path(lab))["cells"]):
+        meta = cell.get("metadata", {}).get("nbgrader", {})
+        if cell["cell_type"] != "code" or meta.get("grade"):
+            continue  # markdown, and the test cells, which only call the checks
+        key = meta["grade_id"] if meta.get("solution") else f"given cell {index}"
+        cells[key] = ast.parse(cell_source(cell))
+    defined = {node.name: key for key, tree in cells.items() for node in tree.body
                if isinstance(node, (ast.FunctionDef, ast.ClassDef))}
-    uses = {gid: {defined[n.id] for n in ast.walk(ast.parse(source))
-                  if isinstance(n, ast.Name) and n.id in defined}
-            for gid, source in answers.items()}
+    uses = {key: {defined[n.id] for n in ast.walk(tree)
+                  if isinstance(n, ast.Name) and n.id in defined} for key, tree in cells.items()}
+    answers = {key for key in cells if not key.startswith("given cell ")}
     out = {}
     args = check_args(lab)
     for test_cell, calls in check_calls(lab).items():
@@ -288,7 +294,7 @@ def exercise_cells(lab: str) -> dict[str, frozenset[str]]:
             for other in uses[todo.pop()] - reach:
                 reach.add(other)
                 todo.append(other)
-        out[test_cell] = frozenset(reach)
+        out[test_cell] = frozenset(reach & answers)
     return out
 
 

@@ -57,17 +57,13 @@ def mutant_rounds(lab: str) -> list[list[int]]:
 
     Mutants are packed into as few notebooks as possible, with two rules: no two mutants of
     one graded cell share a notebook, and no mutant shares one with a mutant of a cell that the
-    other's exercise reaches (:func:`tests.conftest.exercise_cells`, read from the notebook,
-    plus any ``DEPENDS`` a catalogue declares: graded cell -> answer cells). Each mutant's own
-    cell then loses its points only through its own mistake.
+    other's exercise reaches (:func:`tests.conftest.exercise_cells`, read from the notebook's
+    code, through its given cells too, never declared by hand). Each mutant's own cell then
+    loses its points only through its own mistake.
     """
-    import importlib
-
-    catalogue = importlib.import_module(f"tests.mutants.{lab.split('_')[0]}")
-    mutants = catalogue.MUTANTS
-    depends = getattr(catalogue, "DEPENDS", {})
+    mutants = mutants_of(lab)
     reach = exercise_cells(lab)
-    needs = {cell: set(reach[cell]) | set(depends.get(cell, ())) for cell in reach}
+    needs = {cell: set(reach[cell]) for cell in reach}
     for m in mutants:
         needs[m.test_cell].add(m.cell)
     rounds: list[list[int]] = []
@@ -325,6 +321,12 @@ def test_what_an_exercise_reaches_is_read_from_the_notebook():
     assert {"relations", "backups", "evaluation", "policy_iteration"} <= \
         exercise_cells("lab05_bellman")["check_policy_iteration"]
     assert exercise_cells("lab06_sampled_backups")["check_exploration"] == {"exploration"}
+    # Through given code: lab 04's Fisher-vector product differentiates the given mean_kl,
+    # which calls the student's kl_categorical; TRPO's step reaches CG and the line search.
+    lab04 = exercise_cells("lab04_trust_regions")
+    assert "kl" in lab04["check_fvp"]
+    assert {"kl", "fvp", "cg", "line_search"} <= lab04["check_trpo_step"]
+    assert {"kl", "ppo_loss", "collect_vector"} <= lab04["check_ppo"]
 
 
 @per_lab("nbgraded")

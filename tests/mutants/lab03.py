@@ -205,9 +205,3 @@ MUTANTS = [
            (("next_values = value(next_obs)", "next_values = value(obs)"),),
            "uses V(s_t) where V(s_t+1) belongs", "check_vpg"),
 ]
-
-# Graded cell -> answer cells of other exercises its checks run. tests/test_grading.py packs
-# mutants of independent exercises into one graded notebook; these never share one.
-DEPENDS = {
-    "check_vpg": ("collect_batch", "td_residuals", "gae", "pg_loss"),
-}

@@ -297,12 +297,3 @@ MUTANTS = [
              "gamma, lam)\n"),),
            "did not get the batch's valid mask", "check_trpo"),
 ]
-
-# Graded cell -> answer cells of other exercises its checks run. tests/test_grading.py packs
-# mutants of independent exercises into one graded notebook; these never share one.
-DEPENDS = {
-    "check_fvp": ("kl",),   # through the given mean_kl, which calls kl_categorical
-    "check_trpo_step": ("kl", "fvp", "cg", "line_search"),
-    "check_ppo": ("kl", "ppo_loss", "collect_vector"),
-    "check_trpo": ("kl", "fvp", "cg", "line_search", "trpo_step", "ppo_loss", "collect_vector"),
-}
