@@ -250,3 +250,18 @@ def test_mutants_still_fail_by_name_through_the_oracles():
         if mutant.test_cell in ("check_returns", "check_advantages"):
             verdict = mutant_first_failure(lab, mutant, 0)
             assert verdict is not None and mutant.message in verdict.message, mutant.name
+
+
+def test_a_mismatch_is_shown_with_the_digits_that_differ():
+    """A message that says "got 0.0601482, expected 0.0601482" tells the student nothing:
+    the numbers get as many digits as it takes to differ, and how far apart they are."""
+    from rlcourse.checks.toolkit import first_mismatch
+
+    close_call = first_mismatch([1.0, 0.06014823], [1.0, 0.06014817], atol=1e-9, rtol=1e-7)
+    assert close_call.startswith("at index (1,): got 0.06014823, expected 0.06014817"), close_call
+    assert "off by 6e-08" in close_call and "more than the tolerance" in close_call
+    big = first_mismatch([1e6 + 0.25], [1e6], atol=1e-3, rtol=1e-9)
+    assert "got 1000000.2, expected 1000000 (off by 0.25" in big, big
+    plain = first_mismatch([[0.5, 2.0]], [[0.5, 3.0]])
+    assert plain == "at index (0, 1): got 2, expected 3", plain
+    assert "got nan" in first_mismatch([float("nan")], [1.0])

@@ -150,7 +150,13 @@ def first_mismatch(got, expected, atol: float = 1e-8, rtol: float = 1e-6) -> str
     got, expected = np.asarray(got, dtype=np.float64), np.asarray(expected, dtype=np.float64)
     bad = ~np.isclose(got, expected, atol=atol, rtol=rtol)
     index = tuple(int(i) for i in np.argwhere(bad)[0])
-    return f"at index {index}: got {got[index]:.6g}, expected {expected[index]:.6g}"
+    g, e = float(got[index]), float(expected[index])
+    # Enough digits to show the difference: 0.0601482 and 0.0601482 say nothing.
+    digits = next((d for d in range(6, 18) if f"{g:.{d}g}" != f"{e:.{d}g}"), 17)
+    text = f"at index {index}: got {g:.{digits}g}, expected {e:.{digits}g}"
+    if digits > 6 and np.isfinite(g) and np.isfinite(e):
+        text += f" (off by {g - e:.2g}, more than the tolerance {atol + rtol * abs(e):.2g})"
+    return text
 
 
 def mistake_id(message: str) -> str:
