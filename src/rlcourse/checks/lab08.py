@@ -939,9 +939,10 @@ def check_a2c_iterations(answer: dict, describe: str, s: dict, n_check: int) -> 
         if k > 0 and s["normalize_obs"] and count is not None and previous_count is not None \
                 and count <= previous_count:
             fail(f"{where}: collect_same_step got an obs_normalizer that has seen {count} "
-                 f"observations, after {previous_count} in the batch before: build it once, "
-                 "before the loop, so that its statistics run over every batch (a new one each "
-                 "batch normalizes each batch by itself)", "normalizer_restarted")
+                 f"observations, no more than the one the previous batch began with "
+                 f"({previous_count}): build it once, before the loop, so that its statistics "
+                 "run over every batch (a new one each batch normalizes each batch by itself)",
+                 "normalizer_restarted")
         previous_count = count
         batch = collect["result"]
         if not isinstance(batch, dict) or any(key not in batch for key in (
