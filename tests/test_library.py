@@ -249,7 +249,7 @@ def test_episode_logs_become_curves_and_a_sample_efficiency():
 def test_make_export_writes_what_is_committed_and_follows_a_changed_notebook(tmp_path):
     """`make export`'s first command, run on a copy of the checkout: unchanged notebooks give
     the committed reference modules byte for byte; a changed answer cell changes its module;
-    the target runs exactly the two commands whose --check forms the suite relies on."""
+    the target runs exactly the two commands whose --check forms the suite runs elsewhere."""
     import shutil
     import subprocess
     import sys
@@ -273,12 +273,10 @@ def test_make_export_writes_what_is_committed_and_follows_a_changed_notebook(tmp
     assert "return q - v_from_q(q, pi)[:, None]  # changed" in changed
     dry = subprocess.run(["make", "-n", "--no-print-directory", "-o", ".venv/.rlcourse-installed",
                           "export"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    # (Their --check forms run as test_reference_modules_are_in_sync_with_the_solution_notebooks
+    # and tests/test_oracles.py::test_the_recorded_answers_are_what_the_oracles_give_now.)
     assert dry.stdout.split("\n")[:2] == [".venv/bin/python -m rlcourse.export",
                                           ".venv/bin/python -m rlcourse.checks.oracles"], dry.stdout
-    for module in ("rlcourse.export", "rlcourse.checks.oracles"):
-        checked = subprocess.run([sys.executable, "-m", module, "--check"], cwd=REPO,
-                                 capture_output=True, text=True, timeout=600)
-        assert checked.returncode == 0, checked.stdout[-2000:] + checked.stderr[-2000:]
 
 
 def test_make_clean_removes_builds_and_caches_and_keeps_work_and_the_course(tmp_path):

@@ -43,20 +43,19 @@ def stub_check():
 def tmp_strays():
     # Everything under /tmp that is neither what the kernel wrote nor on the way to a folder
     # bound into it: a checkout under /tmp must not bring its neighbours along.
+    # A hidden folder (an empty mount) shows its name, and holds at most the way to a folder
+    # bound back inside it (a checkout under /tmp is hidden, its venv and package bound back).
     bound, hidden = %(bound)r, %(hidden)r
     strays, stack = [], ["/tmp/" + e for e in os.listdir("/tmp") if e not in ("x", "big")]
     while stack:
         path = stack.pop()
         if path in bound:
             continue
-        if path in hidden:  # hidden by an empty mount: its name shows, nothing in it
-            if os.path.isdir(path) and os.listdir(path):
-                strays.append(path + " (hidden, but not empty)")
-            continue
-        if not any(b.startswith(path + "/") for b in bound):
+        if path in hidden or any(b.startswith(path + "/") for b in bound):
+            if os.path.isdir(path) and not os.path.islink(path):
+                stack.extend(path + "/" + child for child in os.listdir(path))
+        else:
             strays.append(path)
-        elif os.path.isdir(path) and not os.path.islink(path):
-            stack.extend(path + "/" + child for child in os.listdir(path))
     return sorted(strays)
 report = {
   "solutions": sorted(os.listdir(%(repo)r + "/solutions")) if os.path.isdir(%(repo)r + "/solutions") else None,
