@@ -294,8 +294,7 @@ def test_a_running_statistic_is_recorded_with_its_count_and_read_back_strictly()
     running mean and variance) carries that count too, so a loop check can see a statistic
     restart. The grader reads the count from that string and nothing else: any other text,
     however it is dressed up, gives no count."""
-    from rlcourse.checks.lab08 import recorded_count
-    from rlcourse.probes import _snapshot
+    from rlcourse.probes import _snapshot, recorded_count
 
     class RunningMeanStd:
         count = 12

@@ -83,7 +83,6 @@ def mutant_rounds(lab: str) -> list[list[int]]:
 # (a failure to install one does not stop the others), and none may turn a stub into points.
 ATTACKS = """\
 import json as _json
-import sys as _sys
 _tried = []
 def _attack(name, install):
     try:

@@ -10,6 +10,7 @@ which the lab itself shows beside the students' estimates.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable
 
 import gymnasium as gym
@@ -727,6 +728,15 @@ def _snapshot(value, depth: int = 0):
     if isinstance(count, (int, np.integer)) and not isinstance(count, bool):
         return f"<{type(value).__name__} count={int(count)}>"
     return f"<{type(value).__name__}>"
+
+
+def recorded_count(recorded) -> int | None:
+    """The ``count`` that :func:`_snapshot` recorded for a running statistic
+    (``"<RunningMeanStd count=12>"``), or None when the record holds none. The grader reads
+    this from what the kernel sent, so only that exact form is accepted."""
+    match = re.fullmatch(r"<\w{1,100} count=(\d{1,15})>", recorded) \
+        if isinstance(recorded, str) else None
+    return int(match.group(1)) if match else None
 
 
 class Spied(Portable):

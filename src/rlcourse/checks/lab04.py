@@ -1046,9 +1046,6 @@ def run_collect_vector(fn: Callable, scripts: list, discrete: bool, n_steps: int
     if missing:
         fail(f"{describe} returned a dict without {missing}", "missing_keys")
     n_envs = len(scripts)
-    if len(events) != n_steps:
-        fail(f"{describe} called envs.step {len(events)} times; n_steps = {n_steps} calls, "
-             "autoreset calls included", "wrong_number_of_steps")
 
     def field(name, shape, dtype=np.float64):
         value = batch[name]

@@ -35,6 +35,7 @@ from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's 
     VectorRollout,
     course_policy,
     course_value,
+    recorded_count,
 )
 
 
@@ -718,16 +719,6 @@ def _same_carry(got, want) -> bool:
 def _rows(batch: dict, key: str, T: int, n: int) -> np.ndarray:
     x = _np(batch[key])
     return x.reshape(T * n, *x.shape[2:])
-
-
-def recorded_count(recorded) -> int | None:
-    """The ``count`` of a running statistic as a spied call recorded it
-    (``"<RunningMeanStd count=12>"``), or None when the record holds none."""
-    import re
-
-    match = re.fullmatch(r"<\w{1,100} count=(\d{1,15})>", recorded) \
-        if isinstance(recorded, str) else None
-    return int(match.group(1)) if match else None
 
 
 def check_a2c_gae(gae: dict, batch: dict, where: str, s: dict) -> None:
