@@ -9,7 +9,7 @@ A :class:`TabularMDP` holds the whole model of a finite, discounted MDP (lecture
 * ``terminal[s]``: ``True`` where the episode ends on arrival. A terminal state absorbs: by
   convention its rows of ``P`` point back to itself with zero reward, so every backup leaves
   its value at 0 whatever the arrays say.
-* ``initial[s]``: the initial-state distribution mu (S 18:21 calls it the start distribution).
+* ``initial[s]``: the initial-state distribution mu (S 17:57 introduces it beside the MDP).
 
 Later labs (05, 06) run Bellman backups on these arrays, vectorized with numpy.
 

@@ -1,6 +1,6 @@
 """The trajectory record, seeding, and the fast-mode switch that tests and grading use.
 
-The episodic setting (lecture 01, S 18:21): an episode starts from ``s_0 ~ mu`` and runs until
+The episodic setting (lecture 01, S 18:24–20:57): an episode starts from ``s_0 ~ mu`` and runs until
 it reaches a terminal state (``terminated``) or is cut off by a time limit (``truncated``).
 The two are different facts about the world, and later labs treat them differently: a
 value estimate bootstraps through a truncation, never through a termination.
