@@ -23,10 +23,13 @@ from rlcourse.checks.lab03 import (
     run_baseline,
     run_collect_batch,
     run_episode_edge_cases,
+    run_optimal_baseline,
     run_pg_estimate,
     run_returns,
     run_trajectory_score,
     run_vpg,
+    score_rows,
+    unbiased_optimal_baseline,
     unbiased_with_baseline,
     value_batch,
 )
@@ -259,6 +262,55 @@ def group_means_oracle(key, pair, returns):
     return group_means(key, returns), group_means(pair, returns)
 
 
+def optimal_baseline_mistakes(scores, returns) -> list[tuple[np.ndarray, str]]:
+    """What known mistakes give for b*, each with the message naming it."""
+    d = scores.shape[1]
+    squared = scores**2
+
+    def ratio(weights, denominator=None):
+        total = weights.sum(axis=0) if denominator is None else denominator
+        return np.divide(weights.T @ returns, total, out=np.zeros(d), where=total != 0)
+
+    visited = squared.sum(axis=0) > 0
+    norms = np.broadcast_to(squared.sum(axis=1, keepdims=True), scores.shape)
+    return [
+        # First: on scores of order 1e-6 it gives exact zeros, which dividing by N only
+        # approaches.
+        (np.where(squared.sum(axis=0) > 1e-8, ratio(squared), 0.0),
+         "It returns 0 for a coordinate whose scores are small but not zero: only a sum "
+         "sum_i S_ik^2 that is exactly 0 means no episode visited it. Scale does not matter "
+         "to b*, so compare with 0, not with a threshold"),
+        (np.full(d, returns.mean()), "It is the mean return, the plain constant baseline: b* "
+                                     "weights each episode by its squared score, column by "
+                                     "column"),
+        (ratio(np.abs(scores)), "It weights the returns by |S_ik|: the weights are the squared "
+                                "scores S_ik^2"),
+        (ratio(scores), "It weights the returns by S_ik, whose signs cancel: the weights are "
+                        "the squared scores S_ik^2"),
+        (ratio(squared, np.full(d, float(len(returns)))),
+         "It divides by the number of episodes: divide sum_i S_ik^2 R_i by sum_i S_ik^2"),
+        (np.where(visited, ratio(norms)[0] if d else 0.0, 0.0),
+         "It is one number for every parameter, weighted by each episode's squared norm "
+         "||S_i||^2: b* has its own value for each coordinate k, weighted by S_ik^2"),
+        (np.where(visited, ratio(squared), returns.mean()),
+         "Where no episode has a score (sum_i S_ik^2 = 0) it returns the mean return: the "
+         "contract says 0 there"),
+    ]
+
+
+@oracle_def("lab03.optimal_baseline")
+def optimal_baseline_oracle(scores, returns):
+    squared = np.asarray(scores, dtype=np.float64) ** 2
+    total = squared.sum(axis=0)
+    want = np.zeros(squared.shape[1])
+    for k in np.flatnonzero(total > 0):                  # the definition, column by column
+        want[k] = sum(w * r for w, r in zip(squared[:, k], returns, strict=True)) / total[k]
+    mistakes = optimal_baseline_mistakes(np.asarray(scores, np.float64),
+                                         np.asarray(returns, np.float64))
+    # A mistake that gives the right answer on these inputs can't be told apart here.
+    return want, [(wrong, message) for wrong, message in mistakes if not close(wrong, want)]
+
+
 @oracle_def("lab03.td_residuals")
 def td_residuals_oracle(batch, values, next_values, gamma):
     def solver(b, v, nv, g):
@@ -390,6 +442,24 @@ def hidden_state_baseline(state_baseline, *, seed: int = 0) -> int:
                  "state")
     unbiased_with_baseline(state_baseline, "state_baseline", (4,), 1361 + seed)
     return 2
+
+
+@register("lab03.optimal_baseline", hidden=True)
+def hidden_optimal_baseline(optimal_baseline, *, seed: int = 0) -> int:
+    rng = np.random.default_rng(1365 + seed)
+    cases = [
+        (score_rows(rng, 1, 4, zero=(2,)), np.array([3.5]), ", one episode"),
+        (score_rows(rng, 9, 1), np.round(rng.normal(size=9), 3), ", one parameter"),
+        (score_rows(rng, 6, 3, scale=1e-6), np.round(rng.normal(loc=2.0, size=6), 3),
+         ", scores of order 1e-6"),
+        (score_rows(rng, 8, 4, zero=(0, 3)), np.full(8, -2.5), ", every return -2.5"),
+        (score_rows(rng, 10, 6), 1e6 + np.round(rng.normal(size=10), 3),
+         ", returns near 1e6"),
+    ]
+    for scores, returns, shown in cases:
+        run_optimal_baseline(optimal_baseline, scores, returns, shown)
+    unbiased_optimal_baseline(optimal_baseline, 1366 + seed)
+    return len(cases) + 1
 
 
 @register("lab03.td_residuals", hidden=True)

@@ -258,6 +258,40 @@ TIME_BASELINE = [
 # (e) td_residuals, kstep_advantages, gae
 # ---------------------------------------------------------------------------------------------
 
+OPTIMAL_BASELINE = [
+    _rewrite("b* by Python loops over coordinates and episodes", "optimal_baseline", """\
+    n, d = scores.shape
+    baseline = np.zeros(d)
+    for k in range(d):
+        num = den = 0.0
+        for i in range(n):
+            num += scores[i, k] ** 2 * returns[i]
+            den += scores[i, k] ** 2
+        if den != 0.0:
+            baseline[k] = num / den
+    return baseline
+"""),
+    _rewrite("b* by einsum and a mask", "optimal_baseline", """\
+    den = np.einsum("ik,ik->k", scores, scores)
+    num = np.einsum("ik,ik,i->k", scores, scores, returns)
+    visited = den > 0
+    baseline = np.zeros_like(den)
+    baseline[visited] = num[visited] / den[visited]
+    return baseline
+"""),
+    _rewrite("b* as np.average with squared-score weights, column by column", "optimal_baseline",
+             """\
+    return np.array([np.average(returns, weights=column**2) if np.any(column) else 0.0
+                     for column in scores.T])
+"""),
+    _rewrite("b* in torch", "optimal_baseline", """\
+    s, r = torch.as_tensor(scores), torch.as_tensor(returns)
+    den = (s * s).sum(0)
+    num = (s * s * r[:, None]).sum(0)
+    return torch.where(den > 0, num / torch.where(den > 0, den, 1.0), 0.0).numpy()
+"""),
+]
+
 TD_RESIDUALS = [
     _rewrite("TD residuals by a Python loop over the steps", "td_residuals", """\
     deltas = np.empty(len(rewards))
@@ -531,8 +565,8 @@ VPG = [
 ]
 
 ALTERNATIVES = (TRAJECTORY_SCORE + TABULAR_PG_ESTIMATE + TOTAL_RETURN + REWARD_TO_GO + PG_LOSS
-                + STATE_BASELINE + TIME_BASELINE + TD_RESIDUALS + KSTEP_ADVANTAGES + GAE
-                + COLLECT_BATCH + VPG)
+                + STATE_BASELINE + TIME_BASELINE + OPTIMAL_BASELINE + TD_RESIDUALS
+                + KSTEP_ADVANTAGES + GAE + COLLECT_BATCH + VPG)
 
 # ---------------------------------------------------------------------------------------------
 # Correct solutions that the checks reject: not run by the tests (see the comment of each)

@@ -26,7 +26,15 @@ import numpy as np
 from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, gradient, register
 from rlcourse.checks.oracles import oracle
-from rlcourse.checks.toolkit import Z_TOL, as_array, close, diagnose, first_mismatch, is_torch
+from rlcourse.checks.toolkit import (
+    Z_TOL,
+    as_array,
+    close,
+    diagnose,
+    first_mismatch,
+    is_torch,
+    judge,
+)
 from rlcourse.mdp import (
     TabularMDP,
     exact_policy_gradient,
@@ -434,6 +442,86 @@ def check_state_baseline(state_baseline: Callable, *, seed: int = 0) -> int:
                  "state")
     unbiased_with_baseline(state_baseline, "state_baseline", (4,), 361 + seed)
     return 3
+
+
+def score_rows(rng: np.random.Generator, n: int, d: int, zero: tuple[int, ...] = (),
+               scale: float = 1.0) -> np.ndarray:
+    """``(n, d)`` per-episode scores of mixed signs; the columns in ``zero`` are never visited."""
+    scores = np.round(rng.normal(scale=scale, size=(n, d)), 3) if scale == 1.0 \
+        else rng.normal(scale=scale, size=(n, d))
+    scores[:, list(zero)] = 0.0
+    return scores
+
+
+def run_optimal_baseline(fn: Callable, scores: np.ndarray, returns: np.ndarray, shown: str,
+                         rtol: float = 1e-6) -> np.ndarray:
+    """Call ``optimal_baseline``, read its ``(d,)`` answer and judge it."""
+    n, d = scores.shape
+    describe = f"optimal_baseline(scores of shape {scores.shape}, returns{shown})"
+    unvisited = np.flatnonzero(~(scores != 0).any(axis=0))
+    got = as_array(call(fn, scores.copy(), returns.copy(), describe=describe), describe, (d,),
+                   hints={(n,): "one value per episode: b* has one value per parameter, a sum "
+                                "over the episodes (axis 0) for each column"},
+                   finite_hint=(f"coordinates {unvisited.tolist()} have a zero score in every "
+                                "episode, so sum_i S_ik^2 = 0 and the ratio is 0/0: return 0 "
+                                "there" if len(unvisited) else ""))
+    want, mistakes = oracle("lab03.optimal_baseline", scores, returns)
+    judge(got, want, describe, mistakes, "b*_k = sum_i S_ik^2 R_i / sum_i S_ik^2, and 0 where "
+          "sum_i S_ik^2 = 0", rtol=rtol)
+    return got
+
+
+def second_moments(scores: np.ndarray, returns: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``(d,)``: ``sum_i (R_i - b_k)^2 S_ik^2``, what b* minimizes coordinate by coordinate."""
+    return (((returns[:, None] - b[None, :]) * scores) ** 2).sum(axis=0)
+
+
+@register("lab03.optimal_baseline")
+def check_optimal_baseline(optimal_baseline: Callable, *, seed: int = 0) -> int:
+    """optimal_baseline(scores (N, d), returns (N,)) -> (d,)."""
+    rng = np.random.default_rng(365 + seed)
+    scores = score_rows(rng, 7, 5, zero=(3,))
+    returns = np.round(rng.normal(loc=5.0, scale=3.0, size=7), 3)
+    got = run_optimal_baseline(optimal_baseline, scores, returns, "")
+    # Whatever the definition, b* can't lose to the batch's mean return, coordinate by
+    # coordinate, on the quantity it minimizes.
+    mean = np.full(scores.shape[1], returns.mean())
+    worse = second_moments(scores, returns, got) > second_moments(scores, returns, mean) + 1e-9
+    if worse.any():
+        k = int(np.flatnonzero(worse)[0])
+        fail(f"optimal_baseline: in coordinate {k}, sum_i (R_i - b_k)^2 S_ik^2 is larger with "
+             f"your b_k = {got[k]:.4g} than with the mean return {mean[k]:.4g}; b* minimizes it",
+             "does_not_minimize_the_second_moment")
+    unbiased_optimal_baseline(optimal_baseline, 366 + seed)
+    return 2
+
+
+def unbiased_optimal_baseline(fn: Callable, seed: int) -> None:
+    """The tiny MDP: R(tau) minus the student's b*, fitted on the same batch, is within Z_TOL
+    standard errors of the exact gradient (b* from the batch itself biases it by O(1/N) only)."""
+    rng = np.random.default_rng(seed)
+    mdp = tiny_mdp()
+    logits = rng.normal(scale=0.5, size=(mdp.n_states, mdp.n_actions))
+    n_episodes = 4000
+    batch = sample_episodes(mdp, logits, n_episodes, rng)
+    scores = oracle("lab03.pg_terms", logits, batch, np.ones(len(batch)), live_only=True)
+    if scores is None:
+        return
+    returns = np.asarray(batch.episode_returns, dtype=np.float64)      # every episode ends
+    describe = f"optimal_baseline(scores of {n_episodes} tiny-MDP episodes, their returns)"
+    b = as_array(call(fn, scores.copy(), returns.copy(), describe=describe), describe,
+                 (scores.shape[1],))
+    terms = (returns[:, None] - b[None, :]) * scores
+    got = terms.mean(axis=0).reshape(logits.shape)
+    se = terms.std(axis=0).reshape(logits.shape) / math.sqrt(n_episodes)
+    _, exact = exact_policy_gradient(mdp, logits)
+    bad = np.abs(got - exact) > Z_TOL * se + 1e-9
+    if bad.any():
+        index = tuple(int(i) for i in np.argwhere(bad)[0])
+        fail(f"{describe}: with R(tau) minus your b* as weights, the estimate is "
+             f"{got[index]:.4f} at {index}, but the exact gradient is {exact[index]:.4f} (SE "
+             f"{se[index]:.4f}, tolerance {Z_TOL:g} SE): b* must be one constant per parameter, "
+             "the same for every episode", "biases_the_gradient")
 
 
 # ---------------------------------------------------------------------------------------------

@@ -189,6 +189,28 @@ def state_baseline(batch: Batch, returns: np.ndarray, n_states: int) -> np.ndarr
     return (sums / np.maximum(counts, 1))[states]
 
 
+def optimal_baseline(scores: np.ndarray, returns: np.ndarray) -> np.ndarray:
+    """``b*_k = sum_i S_ik^2 R_i / sum_i S_ik^2``: the variance-minimizing constant per parameter.
+
+    Args:
+        scores: ``(N, d)`` one row per episode: its score ``grad_theta log p(tau_i)``, flattened.
+        returns: ``(N,)`` the return ``R(tau_i)`` of each episode.
+
+    Returns:
+        ``(d,)``: the baseline of each coordinate of ``(R - b) S``; 0 where the score is 0 in
+        every episode.
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    returns = np.asarray(returns, dtype=np.float64)
+    if scores.ndim != 2 or returns.shape != (scores.shape[0],):
+        raise ValueError(f"scores must have shape (N, d) and returns (N,), got {scores.shape} "
+                         f"and {returns.shape}")
+    weights = scores**2                               # (N, d): S_ik^2
+    total = weights.sum(axis=0)                       # sum_i S_ik^2
+    weighted = weights.T @ returns                    # sum_i S_ik^2 R_i
+    return np.divide(weighted, total, out=np.zeros_like(total), where=total > 0)
+
+
 def td_residuals(rewards: np.ndarray, values: np.ndarray, next_values: np.ndarray,
                  terminated: np.ndarray, gamma: float) -> np.ndarray:
     """``delta_t = r_t + gamma (1 - terminated_t) V(s_{t+1}) - V(s_t)``, shape ``(T,)``."""
