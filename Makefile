@@ -13,7 +13,7 @@ export MUJOCO_GL ?= egl
 PIP := $(BIN)/python -m pip --disable-pip-version-check
 
 .PHONY: lab instructor test check-fast testdeps release export lectures grade report \
-	gradescope student-kit setup sysdeps clean help
+	gradescope student-kit setup sysdeps clean help site
 
 # Each target's line that starts with `## ` is its help.
 help: ## this list of targets
@@ -114,6 +114,9 @@ release: $(STAMP) ## regenerate labs/ from solutions/ with nbgrader
 export: $(STAMP) ## regenerate rlcourse.reference and the oracle data from the solutions
 	$(BIN)/python -m rlcourse.export
 	$(BIN)/python -m rlcourse.checks.oracles
+
+site: $(STAMP) ## the reader's site in build/site/: executed lectures, student labs, benchmarks [FULL=1]
+	$(BIN)/python -m rlcourse.site $(if $(FULL),--full)
 
 OUT ?= grading
 grade: $(STAMP) ## grade a class: LAB=lab01 SUBMISSIONS=dir [OUT=grading] [WORKERS=n] [COURSE=file] [GRADEBOOK=url]

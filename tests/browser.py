@@ -43,6 +43,8 @@ class Page:
         self.console_errors: list[str] = []
         self.failed_requests: list[str] = []
         self.requests: list[str] = []
+        self.blocked: list[str] = []
+        self.allowed_prefix: str | None = None
         self._loaded = False
 
     def send(self, method: str, **params) -> dict:
@@ -76,6 +78,20 @@ class Page:
                                         f"(request {params.get('requestId')})")
         elif method == "Page.loadEventFired":
             self._loaded = True
+        elif method == "Fetch.requestPaused":
+            # Only the allowed server is reachable: anything else fails as if offline. The
+            # reply is sent without waiting for it (send() ignores replies it did not ask for).
+            url = params.get("request", {}).get("url", "")
+            self._id += 1
+            if url.startswith(self.allowed_prefix or "\0") or url.startswith(("data:", "blob:")):
+                reply = {"method": "Fetch.continueRequest",
+                         "params": {"requestId": params["requestId"]}}
+            else:
+                self.blocked.append(url)
+                reply = {"method": "Fetch.failRequest",
+                         "params": {"requestId": params["requestId"],
+                                    "errorReason": "InternetDisconnected"}}
+            self.ws.send(json.dumps({"id": self._id, **reply}))
 
     def _pump(self, seconds: float, poll: float, until=lambda: False) -> None:
         """Record the page's events for ``seconds``, or until ``until()`` holds."""
@@ -109,8 +125,8 @@ class Page:
         """Read events for a while (late console errors, lazy images)."""
         self._pump(seconds, 0.1)
 
-    def screenshot(self, path: Path) -> Path:
-        data = self.send("Page.captureScreenshot", format="png", captureBeyondViewport=True)
+    def screenshot(self, path: Path, full_page: bool = True) -> Path:
+        data = self.send("Page.captureScreenshot", format="png", captureBeyondViewport=full_page)
         Path(path).write_bytes(base64.b64decode(data["data"]))
         return Path(path)
 
@@ -145,9 +161,12 @@ class Browser:
         self.base = f"http://127.0.0.1:{port_file.read_text().split()[0]}"
 
     def open(self, url: str, *, offline: bool = False, width: int = 1000,
-             height: int = 1200, headers: dict[str, str] | None = None) -> Page:
+             height: int = 1200, headers: dict[str, str] | None = None,
+             only: str | None = None) -> Page:
         """Load ``url`` in a fresh tab; ``headers`` go with every request the page makes
-        (an ``Authorization`` header reaches a Jupyter server's API calls too)."""
+        (an ``Authorization`` header reaches a Jupyter server's API calls too). ``only``: a
+        URL prefix (a local server's); every request elsewhere fails as it would offline and
+        is listed in ``page.blocked``."""
         request = urllib.request.Request(f"{self.base}/json/new?about:blank", method="PUT")
         target = json.load(urllib.request.urlopen(request, timeout=30))
         page = Page(self, target)
@@ -158,6 +177,9 @@ class Browser:
         if offline:
             page.send("Network.emulateNetworkConditions", offline=True, latency=0,
                       downloadThroughput=-1, uploadThroughput=-1)
+        if only:
+            page.allowed_prefix = only
+            page.send("Fetch.enable", patterns=[{"urlPattern": "*"}])
         page.send("Emulation.setDeviceMetricsOverride", width=width, height=height,
                   deviceScaleFactor=1, mobile=False)
         page.send("Page.navigate", url=url)

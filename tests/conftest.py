@@ -200,6 +200,37 @@ def shared_once(tmp_path_factory, key: str, build) -> dict:
             done.write_text(json.dumps(build(folder)))
     return json.loads(done.read_text())
 
+def executed_notebook(tmp_path_factory, name: str) -> tuple[Path, float]:
+    """The notebook ``name`` (a path in the repo) run top to bottom in fast mode in a fresh
+    kernel, as Restart & Run All does: once per test run, shared by the notebook tests and the
+    site's test. Returns the executed copy and the seconds the run took."""
+    source = REPO / name
+    key = "executed-" + name.removesuffix(".ipynb").replace("/", "-")
+
+    def run(folder: Path) -> dict:
+        import time
+
+        import papermill
+
+        out = folder / source.name
+        backup = os.environ.get("RLCOURSE_FAST")
+        os.environ["RLCOURSE_FAST"] = "1"
+        start = time.perf_counter()
+        try:
+            papermill.execute_notebook(str(source), str(out), parameters={"FAST": True},
+                                       cwd=str(source.parent), kernel_name="python3",
+                                       progress_bar=False, execution_timeout=600)
+        finally:
+            if backup is None:
+                os.environ.pop("RLCOURSE_FAST", None)
+            else:
+                os.environ["RLCOURSE_FAST"] = backup
+        return {"path": str(out), "seconds": time.perf_counter() - start}
+
+    result = shared_once(tmp_path_factory, key, run)
+    return Path(result["path"]), float(result["seconds"])
+
+
 @pytest.fixture(scope="session")
 def repo() -> Path:
     return REPO

@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import filecmp
-import os
 import subprocess
-import time
-from pathlib import Path
 
 import pytest
 
-from tests.conftest import LABS, REPO, cell_source, cells_by_grade_id, lab_path, load_notebook
+from tests.conftest import (
+    LABS,
+    REPO,
+    cell_source,
+    cells_by_grade_id,
+    executed_notebook,
+    lab_path,
+    load_notebook,
+)
 
 ALL_NOTEBOOKS = sorted(
     p.relative_to(REPO).as_posix()
@@ -104,33 +109,14 @@ def test_lab_shows_stubs_and_one_line_check_cells(lab):
     assert hidden, "the solution notebook has no hidden tests"
 
 
-def execute(name: str, tmp_path: Path) -> tuple[dict, float]:
-    """Run a notebook top to bottom in fast mode in a fresh kernel, as Restart & Run All does."""
-    import papermill
-
-    path = REPO / name
-    out = tmp_path / path.name
-    env_backup = os.environ.get("RLCOURSE_FAST")
-    os.environ["RLCOURSE_FAST"] = "1"
-    start = time.perf_counter()
-    try:
-        papermill.execute_notebook(str(path), str(out), parameters={"FAST": True},
-                                   cwd=str(path.parent), kernel_name="python3",
-                                   progress_bar=False, execution_timeout=600)
-    finally:
-        if env_backup is None:
-            os.environ.pop("RLCOURSE_FAST", None)
-        else:
-            os.environ["RLCOURSE_FAST"] = env_backup
-    return load_notebook(out), time.perf_counter() - start
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("name", EXECUTED)
-def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path):
+def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path_factory):
     # No time limit on the whole run: a slow machine is not a failure. A hung cell is one, and
     # papermill stops it after its execution_timeout (600 s) with a message naming the cell.
-    nb, seconds = execute(name, tmp_path)
+    # The run is shared with the site's test (tests/test_site.py), which shows its outputs.
+    path, seconds = executed_notebook(tmp_path_factory, name)
+    nb = load_notebook(path)
     print(f"{name}: {seconds:.1f} s in fast mode")
     injected = [c for c in nb["cells"] if "injected-parameters" in c["metadata"].get("tags", [])]
     assert injected, "papermill did not inject the parameters"
