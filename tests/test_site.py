@@ -175,7 +175,8 @@ PAGE_REPORT = """(async () => {
     maths: document.querySelectorAll("mjx-container").length,
     maths_errors: document.querySelectorAll("mjx-merror").length,
     images: [...document.images].map(img => ({src: img.getAttribute("src").slice(0, 80),
-                                              width: img.naturalWidth})),
+                                              width: img.naturalWidth,
+                                              alt: (img.getAttribute("alt") || "").trim()})),
     videos: videos,
     prose: prose.innerText,
   };
@@ -207,6 +208,10 @@ def page_problems(browser, url: str, base: str, needs_maths: bool,
             problems.append(f"raw maths in the text: ...{context}...")
     problems += [f"image without a width: {img['src']}" for img in report["images"]
                  if not img["width"]]
+    # A figure says what it shows to a reader who can't see it (a code cell's figure takes its
+    # alt text from the cell's metadata, {"mystnb": {"image": {"alt": ...}}}).
+    problems += [f"image without alt text: {img['src']}" for img in report["images"]
+                 if not img["alt"]]
     for i, video in enumerate(report["videos"]):
         if not (video["duration"] or 0) > 0 or video["error"] or video["code"] \
                 or not video["time"] > 0:
