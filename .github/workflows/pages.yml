@@ -1,7 +1,8 @@
-# The reader's site on GitHub Pages: `make site` on every push to main, then deployed.
-# make site installs the pinned stack into .venv, runs each lecture in fast mode and builds
+# The reader's site on GitHub Pages: `make site FULL=1` on every push to main, then deployed.
+# make site installs the pinned stack into .venv, runs each lecture at its full budgets (the
+# figures and the capstone's video readers should see; fast mode is for tests) and builds
 # build/site/ with Sphinx; the pages need no network once served (MathJax is bundled).
-# For the full budgets, run the workflow by hand with full = true.
+# A run by hand can choose fast mode, to check the workflow quickly.
 name: site
 
 on:
@@ -9,8 +10,8 @@ on:
     branches: [main]
   workflow_dispatch:
     inputs:
-      full:
-        description: "run the lectures with their full budgets (FULL=1)"
+      fast:
+        description: "run the lectures in fast mode (a quick check, not for readers)"
         type: boolean
         default: false
 
@@ -26,6 +27,7 @@ concurrency:
 jobs:
   build:
     runs-on: ubuntu-latest
+    timeout-minutes: 300
     steps:
       - uses: actions/checkout@v4
       - uses: actions/setup-python@v5
@@ -34,7 +36,7 @@ jobs:
       - name: EGL, for the MuJoCo videos rendered headless
         run: sudo apt-get update -qq && sudo apt-get install -y -qq libegl1 libegl-mesa0 libgl1-mesa-dri
       - name: make site
-        run: make site PYTHON=python3.11 ${{ inputs.full && 'FULL=1' || '' }}
+        run: make site PYTHON=python3.11 ${{ !inputs.fast && 'FULL=1' || '' }}
       - uses: actions/upload-pages-artifact@v3
         with:
           path: build/site
