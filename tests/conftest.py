@@ -208,24 +208,10 @@ def executed_notebook(tmp_path_factory, name: str) -> tuple[Path, float]:
     key = "executed-" + name.removesuffix(".ipynb").replace("/", "-")
 
     def run(folder: Path) -> dict:
-        import time
-
-        import papermill
+        from rlcourse.site import execute_notebook
 
         out = folder / source.name
-        backup = os.environ.get("RLCOURSE_FAST")
-        os.environ["RLCOURSE_FAST"] = "1"
-        start = time.perf_counter()
-        try:
-            papermill.execute_notebook(str(source), str(out), parameters={"FAST": True},
-                                       cwd=str(source.parent), kernel_name="python3",
-                                       progress_bar=False, execution_timeout=600)
-        finally:
-            if backup is None:
-                os.environ.pop("RLCOURSE_FAST", None)
-            else:
-                os.environ["RLCOURSE_FAST"] = backup
-        return {"path": str(out), "seconds": time.perf_counter() - start}
+        return {"path": str(out), "seconds": execute_notebook(source, out, True, timeout=600)}
 
     result = shared_once(tmp_path_factory, key, run)
     return Path(result["path"]), float(result["seconds"])

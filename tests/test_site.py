@@ -238,8 +238,6 @@ class QuietHandler(http.server.SimpleHTTPRequestHandler):
         pass
 
 
-def has_maths(page: Path) -> bool:
-    return "\\(" in page.read_text(encoding="utf-8") or "\\[" in page.read_text(encoding="utf-8")
 
 
 @pytest.mark.slow
@@ -255,10 +253,12 @@ def test_every_page_reads_in_a_browser_offline(site, served):
         for page in pages(site):
             name = page.relative_to(site).as_posix()
             shot = SCREENSHOTS / (name.replace("/", "__").removesuffix(".html") + ".png")
-            found = page_problems(browser, served + name, served, has_maths(page), shot)
+            text = page.read_text(encoding="utf-8")
+            needs_maths = "\\(" in text or "\\[" in text
+            found = page_problems(browser, served + name, served, needs_maths, shot)
             problems += [f"{name}: {p}" for p in found]
             counts["pages"] += 1
-            counts["videos"] += page.read_text(encoding="utf-8").count("<video")
+            counts["videos"] += text.count("<video")
     assert counts["pages"] >= 8 + 8 + len(BENCHMARKS) + 6, counts
     assert counts["videos"] >= 4, f"the lectures' videos are missing from the site: {counts}"
     assert not problems, "\n".join(problems[:40])

@@ -289,7 +289,7 @@ def optimal_baseline_mistakes(scores, returns) -> list[tuple[np.ndarray, str]]:
                         "the squared scores S_ik^2"),
         (ratio(squared, np.full(d, float(len(returns)))),
          "It divides by the number of episodes: divide sum_i S_ik^2 R_i by sum_i S_ik^2"),
-        (np.where(visited, ratio(norms)[0] if d else 0.0, 0.0),
+        (np.where(visited, ratio(norms)[0], 0.0),
          "It is one number for every parameter, weighted by each episode's squared norm "
          "||S_i||^2: b* has its own value for each coordinate k, weighted by S_ik^2"),
         (np.where(visited, ratio(squared), returns.mean()),
@@ -300,13 +300,13 @@ def optimal_baseline_mistakes(scores, returns) -> list[tuple[np.ndarray, str]]:
 
 @oracle_def("lab03.optimal_baseline")
 def optimal_baseline_oracle(scores, returns):
-    squared = np.asarray(scores, dtype=np.float64) ** 2
+    scores, returns = np.asarray(scores, np.float64), np.asarray(returns, np.float64)
+    squared = scores**2
     total = squared.sum(axis=0)
     want = np.zeros(squared.shape[1])
     for k in np.flatnonzero(total > 0):                  # the definition, column by column
         want[k] = sum(w * r for w, r in zip(squared[:, k], returns, strict=True)) / total[k]
-    mistakes = optimal_baseline_mistakes(np.asarray(scores, np.float64),
-                                         np.asarray(returns, np.float64))
+    mistakes = optimal_baseline_mistakes(scores, returns)
     # A mistake that gives the right answer on these inputs can't be told apart here.
     return want, [(wrong, message) for wrong, message in mistakes if not close(wrong, want)]
 

@@ -59,15 +59,26 @@ def library_digest(root: Path) -> str:
     return digest.hexdigest()
 
 
-def _execute(source: str, target: str, fast: bool) -> float:
-    """Run one notebook with papermill, in its own folder as Run All would; seconds taken."""
+def execute_notebook(source: Path, target: Path, fast: bool, timeout: int = 1800) -> float:
+    """Run one notebook with papermill, in its own folder as Run All would; seconds taken.
+
+    ``RLCOURSE_FAST`` is set for the run (the kernel inherits it) and restored afterwards.
+    The notebook tests run their notebooks through this too (``tests.conftest``).
+    """
     import papermill
 
+    backup = os.environ.get("RLCOURSE_FAST")
     os.environ["RLCOURSE_FAST"] = "1" if fast else "0"
     start = time.perf_counter()
-    papermill.execute_notebook(source, target, parameters={"FAST": fast},
-                               cwd=str(Path(source).parent), kernel_name="python3",
-                               progress_bar=False, execution_timeout=1800)
+    try:
+        papermill.execute_notebook(str(source), str(target), parameters={"FAST": fast},
+                                   cwd=str(Path(source).parent), kernel_name="python3",
+                                   progress_bar=False, execution_timeout=timeout)
+    finally:
+        if backup is None:
+            os.environ.pop("RLCOURSE_FAST", None)
+        else:
+            os.environ["RLCOURSE_FAST"] = backup
     return time.perf_counter() - start
 
 
@@ -88,7 +99,7 @@ def execute_lectures(root: Path, cache: Path, fast: bool, jobs: int) -> dict[str
         todo.append((source, target, stamp, key))
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-            futures = [(item, pool.submit(_execute, str(item[0]), str(item[1]), fast))
+            futures = [(item, pool.submit(execute_notebook, item[0], item[1], fast))
                        for item in todo]
             for (source, _, stamp, key), future in futures:
                 seconds = future.result()
