@@ -120,6 +120,26 @@ def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path_factory):
     print(f"{name}: {seconds:.1f} s in fast mode")
     injected = [c for c in nb["cells"] if "injected-parameters" in c["metadata"].get("tags", [])]
     assert injected, "papermill did not inject the parameters"
+    # Every figure the notebook describes (a cell with alt text) was drawn by its cell, and
+    # no cell printed a traceback it caught and went on.
+    drawn = 0
+    for cell in nb["cells"]:
+        if cell["cell_type"] != "code":
+            continue
+        kinds = {k for o in cell["outputs"] for k in o.get("data", {})}
+        html = "".join("".join(o.get("data", {}).get("text/html", "")) for o in cell["outputs"])
+        if cell["metadata"].get("mystnb", {}).get("image", {}).get("alt"):
+            assert "image/png" in kinds or "<video" in html, \
+                f"{name} {cell['id']}: has alt text but drew no figure; outputs: {sorted(kinds)}"
+            drawn += 1
+        elif name.startswith("lectures/"):
+            assert "image/png" not in kinds, \
+                f"{name} {cell['id']}: draws a figure with no alt text (its metadata's " \
+                "mystnb.image.alt says what the figure shows, for the site)"
+        text = "".join("".join(o.get("text", "")) for o in cell["outputs"])
+        assert "Traceback (most recent call last)" not in text, f"{name} {cell['id']}: {text}"
+    if name.startswith("lectures/"):
+        assert drawn >= 3, f"{name}: only {drawn} figure cells drew a figure"
     for cell in nb["cells"]:
         meta = cell.get("metadata", {}).get("nbgrader", {})
         if meta.get("grade"):
@@ -127,3 +147,41 @@ def test_notebook_runs_top_to_bottom_in_fast_mode(name, tmp_path_factory):
             assert "\u2714" in text, f"{name}:{meta['grade_id']} did not pass: {cell['outputs']}"
             streams = {o.get("name") for o in cell["outputs"] if o["output_type"] == "stream"}
             assert "stderr" not in streams, f"{name}:{meta['grade_id']} wrote to stderr"
+
+
+LECTURES = sorted(n for n in ALL_NOTEBOOKS if n.startswith("lectures/"))
+# Visible cells over 30 lines, each the implementation of an algorithm its lecture derives,
+# which splitting would hide.
+LONG_CELLS = {
+    ("lectures/04_trust_regions.ipynb", "vpg-measured"): "lab 03's vpg with two measurements",
+    ("lectures/07_dqn.ipynb", "cell-17"): "overestimation_runs: tabular DQN, single and double",
+    ("lectures/08_actor_critic.ipynb", "cell-27"): "a2c: the actor-critic loop",
+}
+
+
+def code_lines(cell: dict) -> int:
+    return len(cell_source(cell).strip().splitlines())
+
+
+@pytest.mark.parametrize("name", LECTURES)
+def test_a_lecture_shows_short_code_cells_and_hides_its_plotting(name):
+    """Readers see the ideas, not the plotting: at least 80% of a lecture's visible code
+    cells are 15 lines or fewer, none is over 30 but the listed algorithms, and the cells the
+    site hides (tag hide-input) are collapsed in JupyterLab too, one click away."""
+    code = [c for c in load_notebook(REPO / name)["cells"] if c["cell_type"] == "code"]
+    hidden = [c for c in code if "hide-input" in c["metadata"].get("tags", [])]
+    visible = [c for c in code if c not in hidden]
+    assert hidden and visible, name
+    short = [c for c in visible if code_lines(c) <= 15]
+    assert len(short) >= 0.8 * len(visible), \
+        f"{name}: {len(short)} of {len(visible)} visible code cells are 15 lines or fewer; " \
+        f"the longest: {sorted(((code_lines(c), c['id']) for c in visible), reverse=True)[:5]}"
+    long = [(c["id"], code_lines(c)) for c in visible
+            if code_lines(c) > 30 and (name, c["id"]) not in LONG_CELLS]
+    assert not long, f"{name}: visible code cells over 30 lines: {long}"
+    for key in LONG_CELLS:
+        if key[0] == name:
+            assert any(c["id"] == key[1] and code_lines(c) > 30 for c in visible), \
+                f"{key} is listed in LONG_CELLS but is no longer a long visible cell"
+    folded = [c["id"] for c in hidden if not c["metadata"].get("jupyter", {}).get("source_hidden")]
+    assert not folded, f"{name}: hide-input cells JupyterLab shows unfolded: {folded}"
