@@ -129,3 +129,15 @@ def test_the_good_policy_keeps_the_order_in_every_batch_tried():
     wins, ratios, returns = step_wins(reference.GOOD_W, range(3))
     assert (wins == 3).all(), ratios.round(4)
     assert (returns > 100).all(), returns
+
+
+def test_the_vpg_thresholds_calibration_runs(capsys):
+    # The script that prints where the VPG checks' thresholds come from (tests/calibrate.py),
+    # on a short budget: one seed, the reference and a catalogued mistake side by side.
+    from tests.calibrate import main
+
+    main(["--run", "hidden", "--seeds", "0", "--steps", "4000", "--mutant", "swaps the policy"])
+    out = capsys.readouterr().out
+    assert "InvertedPendulum-v5, 4000 steps" in out and "threshold is 18" in out
+    assert "| 0 | " in out and "swaps the policy's and the value's step sizes: final" in out
+    assert "reference: final between" in out

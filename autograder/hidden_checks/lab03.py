@@ -521,8 +521,10 @@ def hidden_collect_batch(collect_batch, *, seed: int = 0) -> int:
 
 @register("lab03.vpg", hidden=True)
 def hidden_vpg(vpg, *, seed: int = 0) -> int:
-    # A Gaussian policy on MuJoCo: 20 reference seeds end between 31 and 127 after 16k steps
-    # (the first batch scores 8 to 10).
+    # A Gaussian policy on MuJoCo. `python -m tests.calibrate --run hidden --seeds 0-38`
+    # prints where this run ends: the reference between 20.9 and 127.0 (its first batch
+    # 7 to 12), a policy step ten times too small between 12.0 and 20.7. The floor of 18 only
+    # catches a VPG that does not learn; the replayed policy step catches a slow one.
     run_vpg(vpg, "InvertedPendulum-v5", 16_000, 2000, seed, threshold=18.0, eval_episodes=3,
             eval_threshold=12.0)
     return 1

@@ -208,7 +208,7 @@ MUTANTS = [
            "the mean return of the last two batches", "check_vpg"),
     Mutant("policy optimizer never steps", "vpg",
            (("            pi_optimizer.step()\n", ""),),
-           "the mean return of the last two batches", "check_vpg"),
+           "the policy is where it was before it", "check_vpg"),
     Mutant("history counts iterations, not environment steps", "vpg",
            (('for key, item in (("steps", steps),', 'for key, item in (("steps", iteration),'),),
            "it should count environment steps", "check_vpg"),
@@ -230,4 +230,21 @@ MUTANTS = [
     Mutant("uses V(s_t) where V(s_t+1) belongs", "vpg",
            (("next_values = value(next_obs)", "next_values = value(obs)"),),
            "uses V(s_t) where V(s_t+1) belongs", "check_vpg"),
+    # The policy step, replayed from what pg_loss was given and from the policy the second
+    # batch is collected with. Swapped step sizes learn ten times slower: on the hidden run's
+    # budget they end between 12.0 and 20.7 where the reference ends between 20.9 and 127.0
+    # (seeds 0-38, `python -m tests.calibrate --run hidden --seeds 0-38 --mutant "swaps"`), so
+    # no return threshold tells them apart; the step size does.
+    Mutant("swaps the policy's and the value's step sizes", "vpg",
+           (("torch.optim.Adam(policy.parameters(), lr=pi_lr)",
+             "torch.optim.Adam(policy.parameters(), lr=vf_lr)"),),
+           "not one Adam step with lr=0.01", "check_vpg"),
+    Mutant("weighs the scores with the lambda-returns, not the advantages", "vpg",
+           (("loss = pg_loss(logp, torch.as_tensor(advantages, dtype=torch.float32),",
+             "loss = pg_loss(logp, torch.as_tensor(advantages + values, dtype=torch.float32),"),),
+           "weighs the scores with the lambda-returns", "check_vpg"),
+    Mutant("divides the surrogate by the number of steps, not of episodes", "vpg",
+           (("dtype=torch.float32),\n                           batch.n_episodes)",
+             "dtype=torch.float32),\n                           len(batch))"),),
+           "(the number of steps)", "check_vpg"),
 ]

@@ -29,6 +29,7 @@ from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import (
     Z_TOL,
     as_array,
+    check_adam_first_step,
     close,
     diagnose,
     first_mismatch,
@@ -803,15 +804,17 @@ def _values_of(net, obs: np.ndarray, describe: str) -> np.ndarray:
 
 
 def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma: float,
-                        lam: float, partial: bool = False) -> None:
+                        lam: float, pi_lr: float = 1e-2, partial: bool = False) -> None:
     """Replay the first iteration of a student's ``vpg`` from what it passed its parts.
 
     The batch ``collect_batch`` returned must reach ``gae`` as it is (rewards, ``terminated``
     and ``truncated`` kept apart), with vpg's gamma and lambda; ``values`` and
     ``next_values`` must be the value network's outputs on ``obs`` and ``next_obs`` (the
-    network as ``fit_value`` received it, or as it left it, for a loop that fits first); and
-    ``fit_value`` must regress on returns, not on the advantages. With ``partial`` (vpg
-    raised) only what was reached is replayed.
+    network as ``fit_value`` received it, or as it left it, for a loop that fits first);
+    ``fit_value`` must regress on returns, not on the advantages; ``pg_loss`` must weigh the
+    scores with GAE's advantages (as they are, or standardized) over the batch's episodes; and
+    the policy the second batch is collected with must be one Adam step of ``pi_lr`` from the
+    first's. With ``partial`` (vpg raised) only what was reached is replayed.
     """
     calls = answer.get("calls") if isinstance(answer, dict) else None
     counts = answer.get("counts") if isinstance(answer, dict) else None
@@ -910,6 +913,54 @@ def check_vpg_iteration(answer: dict, describe: str, steps_per_batch: int, gamma
         fail(f"{describe} fits the value function to its own predictions (targets = values), "
              "so it never learns: regress on advantages + values, the lambda-returns",
              mistake="loop_fits_value_to_itself")
+    check_vpg_policy_step(calls, batch, describe, pi_lr)
+
+
+def check_vpg_policy_step(calls: list, batch: Batch, describe: str, pi_lr: float) -> None:
+    """The first iteration's policy step: what ``pg_loss`` was given (the advantages of the
+    ``gae`` call just before it: a loop may refit V and recompute them first), and where the
+    step took the policy (the one the second ``collect_batch`` was given)."""
+    at = next((i for i, r in enumerate(calls) if r.get("name") == "pg_loss"), None)
+    if at is None or calls[at].get("raised"):
+        return
+    loss_call = calls[at]
+    gae_call = next((r for r in reversed(calls[:at]) if r.get("name") == "gae"), None)
+    if gae_call is None:
+        fail(f"{describe} called pg_loss before gae: the policy step weighs the scores with "
+             "the batch's advantages, so compute them first", mistake="loop_pg_before_gae")
+    if gae_call.get("raised"):
+        return
+    T = len(batch)
+    advantages = as_array(gae_call["result"], f"{describe}: gae(...)", (T,), "advantages")
+    values = as_array(_argument(gae_call, "values", 1), f"{describe}: gae(...)", (T,), "values")
+    where = f"{describe}, first iteration: pg_loss(...)"
+    weights = as_array(_argument(loss_call, "advantages", 1), where, (T,), "advantages")
+    spread = float(advantages.std())
+    standardized = (advantages - advantages.mean()) / spread if spread > 0 else advantages
+    if not (close(weights, advantages, atol=1e-4, rtol=1e-4)
+            or close(weights, standardized, atol=1e-3, rtol=1e-3)):
+        if close(weights, advantages + values, atol=1e-4, rtol=1e-4):
+            fail(f"{where} weighs the scores with the lambda-returns A_t + V(s_t), the value "
+                 "targets, instead of the advantages A_t: the baseline V(s_t) must be "
+                 "subtracted. Pass gae's result to pg_loss", mistake="loop_pg_weights_returns")
+        fail(f"{where} was passed advantages that are not gae's result on this batch (nor "
+             f"gae's result standardized): {first_mismatch(weights, advantages, 1e-4, 1e-4)}. "
+             "Pass the advantages gae returned", mistake="loop_pg_wrong_weights")
+    n = _argument(loss_call, "n_episodes", 2)
+    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n != batch.n_episodes:
+        steps = " (the number of steps)" if n == T else ""
+        fail(f"{where} was passed n_episodes={n!r}{steps}, but the batch holds "
+             f"{batch.n_episodes} episodes, counting the one cut off at its end: pass "
+             "batch.n_episodes, the N of the estimator's 1/N", mistake="loop_pg_wrong_n")
+    collects = [r for r in calls if r.get("name") == "collect_batch"]
+    if len(collects) < 2:
+        return
+    before, after = (_argument(r, "policy", 1) for r in collects[:2])
+    if any(p is None or isinstance(p, str) for p in (before, after)):
+        fail(f"{describe}: collect_batch was not given the policy network as its second "
+             "argument, policy")
+    check_adam_first_step(before, after, pi_lr, f"{describe}, between the first and the second "
+                          "collect_batch", "the policy", mistake="loop_not_one_adam_step")
 
 
 def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, seed: int,
@@ -922,13 +973,14 @@ def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, 
     describe = (f"vpg(gym.make({env_id!r}), total_steps={total_steps}, "
                 f"steps_per_batch={steps_per_batch}, seed={seed}{shown}, progress=False)")
     spied = Spied(vpg, (env, total_steps), dict(steps_per_batch=steps_per_batch, seed=seed,
-                                                progress=False, **kwargs), VPG_PARTS)
+                                                progress=False, **kwargs), VPG_PARTS, limit=2)
     answer = call(in_kernel(spied).run, describe=describe)
     env.close()
     raised = answer.get("raised") if isinstance(answer, dict) else None
     # What vpg passed its parts names a mistake even when a part then raised on it.
     check_vpg_iteration(answer, describe, steps_per_batch, kwargs.get("gamma", 0.99),
-                        kwargs.get("lam", 0.95), partial=raised is not None)
+                        kwargs.get("lam", 0.95), kwargs.get("pi_lr", 1e-2),
+                        partial=raised is not None)
     if raised is not None:
         from rlcourse.bridge import StudentError
 
@@ -989,7 +1041,9 @@ def run_vpg(vpg: Callable, env_id: str, total_steps: int, steps_per_batch: int, 
                              "pg_loss": "lab03.pg_loss"})
 def check_vpg(vpg: Callable, *, seed: int = 0) -> int:
     """vpg(env, total_steps, steps_per_batch=..., seed=..., progress=False) -> VPGResult."""
-    # 20 reference seeds end between 116 and 275 (a random policy scores about 22).
+    # `python -m tests.calibrate --run visible --seeds 0-19` prints where this run ends: the
+    # reference between 116.2 and 274.9 (a random policy scores about 22), a policy step ten
+    # times too small between 30.4 and 42.3.
     run_vpg(vpg, "CartPole-v1", 20_000, 2000, seed, threshold=60.0, eval_episodes=3,
             eval_threshold=35.0)
     return 1

@@ -28,7 +28,16 @@ from rlcourse.bridge import in_kernel
 from rlcourse.checks import call, fail, register
 from rlcourse.checks.lab04 import _arg, _np
 from rlcourse.checks.oracles import oracle
-from rlcourse.checks.toolkit import as_array, diagnose, first_mismatch, fmt, is_torch, take_named
+from rlcourse.checks.toolkit import (
+    as_array,
+    check_adam_first_step,
+    diagnose,
+    first_mismatch,
+    fmt,
+    is_torch,
+    net_state,
+    take_named,
+)
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
     ObjectScript,
     ScriptedEnv,
@@ -690,13 +699,6 @@ def check_a2c_loss(a2c_loss: Callable, *, seed: int = 0) -> int:
 A2C_PARTS = ("collect_same_step", "gae_vector", "a2c_loss")
 
 
-def _net_state(net) -> np.ndarray:
-    """A network's parameters and buffers, flat (the network, or its handle in the kernel)."""
-    state = net.state_dict()
-    return np.concatenate([_np(state[k]).reshape(-1) for k in sorted(state)]) if state else \
-        np.zeros(0)
-
-
 def _value_outputs(net, obs: np.ndarray) -> np.ndarray:
     torch = _torch()
     return _np(net.forward(torch.as_tensor(obs, dtype=torch.float32))).reshape(-1)
@@ -855,24 +857,13 @@ def check_a2c_step(loss: dict, next_collect: dict, batch: dict, advantages: np.n
         if isinstance(before, str) or isinstance(after, str) or before is None or after is None:
             fail(f"{where}: a2c_loss and the next collect_same_step call did not both get "
                  f"{name} as a network", "networks_not_passed")
-        delta = np.abs(_net_state(after) - _net_state(before))
         what = "the policy" if name == "policy" else "the value network"
-        if delta.size == 0 or (delta > 0).mean() < 0.5:
-            fail(f"{where}: after the step, {what} is where it was before it"
-                 f" ({int((delta > 0).sum())} of {delta.size} numbers moved): put the "
+        if first:
+            check_adam_first_step(before, after, lr, where, what)
+        elif not (np.abs(net_state(after) - net_state(before)) > 0).mean() >= 0.5:
+            fail(f"{where}: after the step, {what} is where it was before it: put the "
                  "parameters of both networks in the optimizer, and call zero_grad, backward "
                  "and step after each a2c_loss", "network_not_trained")
-        if first:
-            # Adam's first step is lr * g / (|g| + eps) for each parameter: never more than
-            # lr, and close to lr wherever the gradient is well above eps.
-            top, high = float(delta.max()) / lr, float(np.quantile(delta, 0.9)) / lr
-            if not (top <= 1.01 and high >= 0.5):
-                fail(f"{where}: the first step moved {what}'s parameters by up to {top:.3g} x lr "
-                     f"(and 90% of them by less than {high:.3g} x lr). Adam's first step moves "
-                     f"each parameter by lr * g / (|g| + eps): at most lr, and about lr where "
-                     f"the gradient is not tiny. So this is not one Adam step with lr={lr:g}: "
-                     "use torch.optim.Adam with the loop's lr, one step per batch",
-                     "not_one_adam_step")
     if first:
         # To first order, a descent step on the value loss moves every V(s_t) towards its
         # target on the whole: sum_t (V_after - V_before)(R_t - V_before) > 0. (The loss itself

@@ -342,3 +342,38 @@ def check_reproducible(run: Callable[[int], np.ndarray], describe: str, seed: in
     if np.array_equal(first, other):
         fail(f"{describe} gave the same {what} for seeds {seed} and {seed + 1}; draw every "
              f"sample from the {source} you are given, not from a fixed or global one")
+
+
+def net_state(net) -> np.ndarray:
+    """A network's parameters and buffers, flat, in the order of their names (the network,
+    or its handle in the student's kernel: ``state_dict`` crosses the bridge as tensors)."""
+    state = net.state_dict()
+    if not state:
+        return np.zeros(0)
+    return np.concatenate([np.asarray(state[k].detach().numpy() if is_torch(state[k])
+                                      else state[k], dtype=np.float64).reshape(-1)
+                           for k in sorted(state)])
+
+
+def check_adam_first_step(before, after, lr: float, where: str, what: str,
+                          mistake: str = "not_one_adam_step") -> None:
+    """The network ``after`` is one Adam step with step size ``lr`` from ``before``, its first.
+
+    Adam's first step moves each parameter by ``lr * g / (|g| + eps)``: never more than ``lr``,
+    and close to ``lr`` wherever the gradient is well above ``eps``. So the largest move is at
+    most ``lr`` (1% slack) and the 90th percentile at least half of it. A step size ten times
+    off, two steps, or no step fails; so does plain SGD, whose moves scale with the gradient.
+    """
+    delta = np.abs(net_state(after) - net_state(before))
+    if delta.size == 0 or (delta > 0).mean() < 0.5:
+        fail(f"{where}: after the step, {what} is where it was before it"
+             f" ({int((delta > 0).sum())} of {delta.size} numbers moved): put its parameters "
+             "in the optimizer, and call zero_grad, backward and step once per batch",
+             "network_not_trained")
+    top, high = float(delta.max()) / lr, float(np.quantile(delta, 0.9)) / lr
+    if not (top <= 1.01 and high >= 0.5):
+        fail(f"{where}: the first step moved {what}'s parameters by up to {top:.3g} x lr "
+             f"(and 90% of them by less than {high:.3g} x lr). Adam's first step moves "
+             f"each parameter by lr * g / (|g| + eps): at most lr, and about lr where "
+             f"the gradient is not tiny. So this is not one Adam step with lr={lr:g}: "
+             "use torch.optim.Adam with the loop's own step size, one step per batch", mistake)

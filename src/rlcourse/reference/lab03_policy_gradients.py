@@ -371,7 +371,8 @@ def vpg(env: gym.Env, total_steps: int, steps_per_batch: int = 4000, gamma: floa
 
     Build it from this notebook's parts: ``collect_batch`` for each batch, ``gae`` for the
     advantages, ``pg_loss`` for the policy step and ``fit_value`` for the baseline. The check
-    watches what ``vpg`` passes them and replays its first iteration against the definitions.
+    watches what ``vpg`` passes them and replays its first iteration against the definitions,
+    down to the policy's one Adam step of ``pi_lr``.
 
     Args:
         env: a gymnasium env with a flat ``Box`` observation space and a ``Discrete`` or
