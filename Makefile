@@ -24,8 +24,9 @@ help: ## this list of targets
 
 setup: $(STAMP) ## install the course into .venv (every target does it first)
 
-# The venv is rebuilt when the pins or the package metadata change.
-$(STAMP): requirements.txt pyproject.toml
+# The venv is rebuilt when the pins, the package metadata or the install steps (this file)
+# change; an unchanged pin makes pip a quick no-op.
+$(STAMP): requirements.txt pyproject.toml Makefile
 	@$(MAKE) --no-print-directory sysdeps
 	@$(PYTHON) -c 'import sys; v = sys.version_info[:2]; sys.exit(0 if v == (3, 11) else \
 	  f"Python 3.11 is required, but $(PYTHON) is {v[0]}.{v[1]}: run make PYTHON=python3.11 ...")'
@@ -79,11 +80,12 @@ instructor: $(STAMP) ## JupyterLab with nbgrader's formgrader on the course root
 # Tests look at the grader's HTML feedback and formgrader in a real headless browser, and
 # grade into a real PostgreSQL gradebook (a throwaway server each test starts and stops).
 testdeps: ## chromium and PostgreSQL for the browser and gradebook tests
-	@if ! command -v chromium >/dev/null; then \
+	@if ! command -v chromium >/dev/null && ! command -v chromium-browser >/dev/null; then \
 	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing chromium for the headless-browser tests (apt-get)"; \
 	    (apt-get install -y -qq chromium >/dev/null 2>&1 || \
-	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)); \
+	     (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) || \
+	     echo "warning: apt has no chromium package here (on Ubuntu it is a snap); the headless-browser tests will be skipped"); \
 	  else \
 	    echo "warning: chromium not found; the headless-browser tests will be skipped"; \
 	  fi; \

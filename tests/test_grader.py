@@ -27,10 +27,11 @@ from tests.conftest import (
     saved_by_jupyterlab,
     shared_once,
     solution_path,
+    total_points,
 )
 
 LAB = "lab01_mdps"
-FULL = 10.0
+FULL = total_points(LAB)
 # Every test here shares one graded batch: keep them on one xdist worker when it can, and
 # grade it only once when it can't (see shared_once).
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("grader")]
@@ -436,8 +437,10 @@ def test_exports_hold_every_submission(batch):
 
 def exported_files(batch):
     out = batch["out"]
-    return [*(out / "feedback").glob("*.html"), out / "grades.csv",
-            *(out / "gradescope").glob("*/results.json"), *(out / "results").glob("*.json")]
+    pages = [*(out / "feedback").glob("*.html"), *(out / "gradescope").glob("*/results.json"),
+             *(out / "results").glob("*.json")]
+    assert len(pages) >= 3 * len(batch["results"]), f"{len(pages)} exported pages"
+    return [*pages, out / "grades.csv"]
 
 
 def test_feedback_never_shows_hidden_checks(batch):
@@ -763,4 +766,11 @@ def test_feedback_pages_render_in_a_headless_browser(batch, tmp_path):
         shot = tmp_path / f"{name}.png"
         subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=900,1200",
                         page.as_uri()], capture_output=True, timeout=120)
-        assert shot.stat().st_size > 10_000, "the screenshot is blank"
+        # The page was drawn: the picture holds text and colour, not one flat background.
+        import imageio.v3 as iio
+        import numpy as np
+
+        pixels = iio.imread(shot)[..., :3].reshape(-1, 3)
+        inked = np.mean(np.any(pixels < 200, axis=1))
+        assert len(np.unique(pixels, axis=0)) > 50 and 0.005 < inked < 0.9, \
+            f"the screenshot of {name} looks blank: {inked:.1%} of its pixels are inked"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import REPO, lab_path, shared_once, solution_path
+from tests.conftest import REPO, filled_in, lab_path, shared_once, solution_path, total_points
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("gradescope")]
 
@@ -57,8 +57,10 @@ def run_autograder(bundle, tmp_path, submission: bytes | None, link=None) -> dic
 
 
 def test_the_bundle_grades_the_solution_full_marks(bundle, tmp_path):
-    results = run_autograder(bundle, tmp_path, solution_path("lab01_mdps").read_bytes())
-    assert results["score"] == 10.0
+    # What a student uploads: the released lab with the answers typed in, saved by JupyterLab.
+    submission = json.dumps(filled_in("lab01_mdps"), indent=1).encode()
+    results = run_autograder(bundle, tmp_path, submission)
+    assert results["score"] == total_points("lab01_mdps") > 0
     # Each graded cell is a Gradescope test, named by its exercise's title in the notebook.
     from rlcourse.grading.engine import exercise_titles
     from tests.conftest import load_notebook

@@ -232,7 +232,14 @@ def nbgrade_lab(lab: str, root) -> dict:
         for student in submissions:
             notebook = gradebook.find_submission_notebook(LAB, LAB, student)
             scores[student] = {g.name: (g.score, g.max_score) for g in notebook.grades}
-    return {"lab": lab, "root": str(root), "scores": scores}
+    # What each graded cell printed in nbgrader's autograded copy: why it scored what it did.
+    outputs = {}
+    for student in submissions:
+        graded = load_notebook(root / "autograded" / student / LAB / f"{LAB}.ipynb")
+        outputs[student] = {
+            c["metadata"]["nbgrader"]["grade_id"]: json.dumps(c.get("outputs", []))
+            for c in graded["cells"] if c["metadata"].get("nbgrader", {}).get("grade")}
+    return {"lab": lab, "root": str(root), "scores": scores, "outputs": outputs}
 
 
 @per_lab("graded")
@@ -287,12 +294,36 @@ def test_each_mutant_loses_the_points_of_its_exercise_and_is_told_why(graded):
         if not t["points"] == 0 < t["max_points"]:
             wrong.append(f"{mutant.name}: {mutant.test_cell} scored {t['points']}")
         failed = [m for m in t["messages"] if m.startswith("\u2718")]
-        # A mistake only the hidden checks catch is shown as "hidden checks failed".
-        if not any(mutant.message in m for m in failed) and \
-                not all(m.endswith("hidden checks failed") for m in failed):
+        # A mistake only the hidden checks catch is shown as "hidden checks failed"; the
+        # gradebook's mistake ids must still show the answer ran (not a missing definition).
+        hidden_only = failed and all(m.endswith("hidden checks failed") for m in failed)
+        if not any(mutant.message in m for m in failed) and not hidden_only:
             wrong.append(f"{mutant.name}: no message names it: {failed}")
+        if hidden_only and {"not_defined", "not_done"} & set(t["mistakes"]):
+            wrong.append(f"{mutant.name}: its answer never ran: {t['mistakes']}")
     assert not wrong, wrong
     assert len(mutants_of(graded["lab"])) >= 3
+
+
+@per_lab("graded")
+def test_a_mutant_costs_no_points_outside_its_exercise(graded):
+    # A zero on the mutant's own cell could come from a dead kernel or a NameError that cost
+    # every cell its points. In each mutant notebook, a graded cell whose exercise reaches no
+    # mutated answer keeps its full points.
+    mutants = mutants_of(graded["lab"])
+    reach = exercise_cells(graded["lab"])
+    kept = 0
+    for k, members in enumerate(graded["rounds"]):
+        student = f"mutants-{k:02d}"
+        mutated = {mutants[i].cell for i in members}
+        for cell, t in graded["tests"][student].items():
+            if cell in {mutants[i].test_cell for i in members} or reach.get(cell, set()) & mutated:
+                continue
+            assert t["points"] == t["max_points"] > 0, \
+                f"{student} ({[mutants[i].name for i in members]}): {cell} lost points: " \
+                f"{t['messages']}"
+            kept += 1
+    assert kept > 0, "no mutant notebook had a graded cell outside its mutants' exercises"
 
 
 def test_mutants_that_share_a_notebook_never_touch_each_others_exercise():
@@ -337,6 +368,9 @@ def test_nbgrader_autograde_gives_the_solution_full_marks_and_the_lab_zero(nbgra
     assert scores["blank"] and scores["blank"].keys() == scores["reference"].keys(), scores
     for cell, (score, max_score) in scores["blank"].items():
         assert score == 0 and max_score > 0, f"{cell}: {score}/{max_score}"
+        # Zero because the stubs were never filled in, not because the notebook broke.
+        assert "Replace `raise NotImplementedError()`" in nbgraded["outputs"]["blank"][cell], \
+            f"{cell}: {nbgraded['outputs']['blank'][cell][:1500]}"
 
 
 @per_lab("nbgraded")

@@ -321,3 +321,34 @@ def test_make_refuses_a_python_that_is_not_3_11_and_says_which_to_use(tmp_path):
         result.stdout[-2000:] + result.stderr[-2000:]
     assert "make PYTHON=python3.11" in result.stderr
     assert not (tmp_path / "venv").exists(), "a venv was made before the version was checked"
+
+
+def test_the_venv_is_rebuilt_when_the_pins_or_the_install_steps_change(tmp_path):
+    """A reused checkout's .venv is not trusted after a change to what installs it: make
+    sees the stamp out of date when requirements.txt, pyproject.toml or the Makefile (its
+    pip steps) is newer, and up to date otherwise."""
+    import os
+    import shutil
+    import subprocess
+
+    for name in ("Makefile", "requirements.txt", "pyproject.toml"):
+        shutil.copy(REPO / name, tmp_path / name)
+    stamp = tmp_path / "venv" / ".rlcourse-installed"
+    stamp.parent.mkdir()
+    stamp.touch()
+    later = stamp.stat().st_mtime + 10
+    os.utime(stamp, (later, later))
+
+    def up_to_date() -> bool:
+        done = subprocess.run(["make", "-q", "VENV=venv", "venv/.rlcourse-installed"],
+                              cwd=tmp_path, capture_output=True, text=True, timeout=60)
+        assert done.returncode in (0, 1), done.stdout + done.stderr
+        return done.returncode == 0
+
+    assert up_to_date()
+    for name in ("Makefile", "requirements.txt", "pyproject.toml"):
+        newer = later + 10
+        os.utime(tmp_path / name, (newer, newer))
+        assert not up_to_date(), f"a newer {name} did not rebuild the venv"
+        os.utime(tmp_path / name, (later - 20, later - 20))
+    assert up_to_date()
