@@ -3,6 +3,8 @@ gradient against finite differences and Monte Carlo, batches, and the variance o
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -141,3 +143,37 @@ def test_the_vpg_thresholds_calibration_runs(capsys):
     assert "InvertedPendulum-v5, 4000 steps" in out and "threshold is 18" in out
     assert "| 0 | " in out and "swaps the policy's and the value's step sizes: final" in out
     assert "reference: final between" in out
+
+
+@pytest.mark.parametrize(("field", "value", "says"), [
+    ("n_episodes", np.arange(3), "n_episodes=array"),
+    ("n_episodes", True, "n_episodes=True"),
+    ("n_episodes", "3", "n_episodes='3'"),
+    ("n_episodes", 6, "(the number of steps)"),
+    ("advantages", "<Tensor>", "advantages"),
+    ("advantages", np.full(6, np.nan), "not finite"),
+    ("policy", "<CategoricalPolicy>", "not given the policy network"),
+])
+def test_odd_records_of_the_policy_step_fail_with_a_message(field, value, says):
+    # What the kernel sent about vpg's policy step is plain data of any shape: each odd value
+    # fails the check with a message, never crashes it.
+    from rlcourse.checks import CheckFailure
+    from rlcourse.checks.lab03 import check_vpg_policy_step
+    from rlcourse.sampling import Batch
+
+    T = 6
+    batch = Batch(obs=np.zeros((T, 1)), actions=np.zeros(T, dtype=int), rewards=np.ones(T),
+                  terminated=np.array([0, 0, 1, 0, 0, 0], bool),
+                  truncated=np.array([0, 0, 0, 0, 0, 1], bool), next_obs=np.zeros((T, 1)),
+                  timesteps=np.array([0, 1, 2, 0, 1, 2]), episode_returns=np.array([3.0, 3.0]))
+    advantages = np.linspace(-1, 1, T)
+    loss = {"advantages": advantages, "n_episodes": batch.n_episodes, "logp": np.zeros(T)}
+    policy = {"env": "<Env>", "policy": "<CategoricalPolicy>" if field == "policy" else None}
+    loss[field] = value if field != "policy" else loss.get(field)
+    calls = [{"name": "collect_batch", "arguments": dict(policy), "result": batch, "after": {}},
+             {"name": "gae", "arguments": {"values": np.zeros(T)}, "result": advantages,
+              "after": {}},
+             {"name": "pg_loss", "arguments": loss, "result": 0.0, "after": {}},
+             {"name": "collect_batch", "arguments": dict(policy), "result": batch, "after": {}}]
+    with pytest.raises(CheckFailure, match=re.escape(says)):
+        check_vpg_policy_step(calls, batch, "vpg(...)", 1e-2)

@@ -947,8 +947,9 @@ def check_vpg_policy_step(calls: list, batch: Batch, describe: str, pi_lr: float
              f"gae's result standardized): {first_mismatch(weights, advantages, 1e-4, 1e-4)}. "
              "Pass the advantages gae returned", mistake="loop_pg_wrong_weights")
     n = _argument(loss_call, "n_episodes", 2)
-    if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n != batch.n_episodes:
-        steps = " (the number of steps)" if n == T else ""
+    whole = isinstance(n, (int, np.integer)) and not isinstance(n, bool)
+    if not whole or n != batch.n_episodes:
+        steps = " (the number of steps)" if whole and n == T else ""
         fail(f"{where} was passed n_episodes={n!r}{steps}, but the batch holds "
              f"{batch.n_episodes} episodes, counting the one cut off at its end: pass "
              "batch.n_episodes, the N of the estimator's 1/N", mistake="loop_pg_wrong_n")
