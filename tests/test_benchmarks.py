@@ -66,35 +66,37 @@ def test_grading_benchmark_quick_grades_one_submission_alone_and_in_a_batch():
 # The training comparisons' records come from full runs of hours; here each script runs a few
 # thousand steps of every program it compares, one seed, and its report prints the table and
 # the paired ratios its record is made of.
-def test_dqn_benchmark_runs_ours_and_the_peer_and_reports_the_ratios(tmp_path):
+def run_and_report(script: str, *args: str, tmp_path) -> tuple[list[dict], str]:
+    """``script run ARGS --out F``, then ``script report F``: the records and the report."""
     runs = tmp_path / "runs.jsonl"
-    run("benchmarks/dqn.py", "run", "--seeds", "0", "--steps", "2000", "--out", str(runs))
-    assert [json.loads(line)["who"] for line in runs.read_text().splitlines()] == ["ours", "sb3"]
-    out = run("benchmarks/dqn.py", "report", str(runs))
+    run(script, "run", *args, "--out", str(runs))
+    records = [json.loads(line) for line in runs.read_text().splitlines()]
+    return records, run(script, "report", str(runs))
+
+
+def test_dqn_benchmark_runs_ours_and_the_peer_and_reports_the_ratios(tmp_path):
+    records, out = run_and_report("benchmarks/dqn.py", "--seeds", "0", "--steps", "2000",
+                                  tmp_path=tmp_path)
+    assert [r["who"] for r in records] == ["ours", "sb3"]
     assert re.search(r"^\| 0 \| \d+\.\d \(\d+\) \| \d+\.\d \(\d+\) \|", out, re.M), out
     assert "CPU-time ratio median" in out
 
 
 @pytest.mark.parametrize("algo", ["ppo", "trpo"])
 def test_trust_region_benchmark_runs_ours_and_the_peer_and_reports_the_ratios(algo, tmp_path):
-    runs = tmp_path / "runs.jsonl"
-    run("benchmarks/trust_regions.py", "run", algo, "--seeds", "0", "--peer-seeds", "0",
-        "--steps", "4096", "--out", str(runs))
-    records = [json.loads(line) for line in runs.read_text().splitlines()]
+    records, out = run_and_report("benchmarks/trust_regions.py", algo, "--seeds", "0",
+                                  "--peer-seeds", "0", "--steps", "4096", tmp_path=tmp_path)
     assert [r["impl"] for r in records] == ["ours", "sb3"]
     assert all(r["steps"] >= 4096 for r in records), records
-    out = run("benchmarks/trust_regions.py", "report", str(runs))
     assert f"{algo.upper()} on " in out and "| impl | seed | eval return |" in out
     assert "ours / sb3, CPU time: median" in out
 
 
 def test_actor_critic_benchmark_runs_every_algorithm_and_reports_the_ratios(tmp_path):
-    runs = tmp_path / "runs.jsonl"
-    run("benchmarks/actor_critic.py", "run", "--seeds", "0", "--steps", "4096", "--out",
-        str(runs))
-    names = [json.loads(line)["algorithm"] for line in runs.read_text().splitlines()]
+    records, out = run_and_report("benchmarks/actor_critic.py", "--seeds", "0", "--steps",
+                                  "4096", tmp_path=tmp_path)
+    names = [r["algorithm"] for r in records]
     assert len(names) >= 5 and "SB3-A2C" in names and "A2C" in names, names
-    out = run("benchmarks/actor_critic.py", "report", str(runs))
     for name in names:
         assert f"| {name} |" in out, out
     assert "A2C ours / SB3, cpu time: median" in out

@@ -750,6 +750,9 @@ def test_feedback_pages_render_in_a_headless_browser(batch, tmp_path):
     import shutil as _shutil
     import subprocess
 
+    import imageio.v3 as iio
+    import numpy as np
+
     browser = _shutil.which("chromium") or _shutil.which("chromium-browser")
     if not browser:
         pytest.skip("chromium is not installed (make testdeps installs it)")
@@ -767,9 +770,6 @@ def test_feedback_pages_render_in_a_headless_browser(batch, tmp_path):
         subprocess.run([browser, *flags, f"--screenshot={shot}", "--window-size=900,1200",
                         page.as_uri()], capture_output=True, timeout=120)
         # The page was drawn: the picture holds text and colour, not one flat background.
-        import imageio.v3 as iio
-        import numpy as np
-
         pixels = iio.imread(shot)[..., :3].reshape(-1, 3)
         inked = np.mean(np.any(pixels < 200, axis=1))
         assert len(np.unique(pixels, axis=0)) > 50 and 0.005 < inked < 0.9, \

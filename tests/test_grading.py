@@ -316,8 +316,9 @@ def test_a_mutant_costs_no_points_outside_its_exercise(graded):
     for k, members in enumerate(graded["rounds"]):
         student = f"mutants-{k:02d}"
         mutated = {mutants[i].cell for i in members}
+        tested = {mutants[i].test_cell for i in members}
         for cell, t in graded["tests"][student].items():
-            if cell in {mutants[i].test_cell for i in members} or reach.get(cell, set()) & mutated:
+            if cell in tested or reach.get(cell, set()) & mutated:
                 continue
             assert t["points"] == t["max_points"] > 0, \
                 f"{student} ({[mutants[i].name for i in members]}): {cell} lost points: " \

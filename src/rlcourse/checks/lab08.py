@@ -31,11 +31,11 @@ from rlcourse.checks.oracles import oracle
 from rlcourse.checks.toolkit import (
     as_array,
     check_adam_first_step,
+    check_network_moved,
     diagnose,
     first_mismatch,
     fmt,
     is_torch,
-    net_state,
     take_named,
 )
 from rlcourse.probes import (  # noqa: F401  (helpers that run in the student's kernel)
@@ -860,10 +860,8 @@ def check_a2c_step(loss: dict, next_collect: dict, batch: dict, advantages: np.n
         what = "the policy" if name == "policy" else "the value network"
         if first:
             check_adam_first_step(before, after, lr, where, what)
-        elif not (np.abs(net_state(after) - net_state(before)) > 0).mean() >= 0.5:
-            fail(f"{where}: after the step, {what} is where it was before it: put the "
-                 "parameters of both networks in the optimizer, and call zero_grad, backward "
-                 "and step after each a2c_loss", "network_not_trained")
+        else:
+            check_network_moved(before, after, where, what)
     if first:
         # To first order, a descent step on the value loss moves every V(s_t) towards its
         # target on the whole: sum_t (V_after - V_before)(R_t - V_before) > 0. (The loss itself

@@ -355,6 +355,18 @@ def net_state(net) -> np.ndarray:
                            for k in sorted(state)])
 
 
+def check_network_moved(before, after, where: str, what: str) -> np.ndarray:
+    """At least half of the network's numbers changed from ``before`` to ``after``; returns
+    how far each moved."""
+    delta = np.abs(net_state(after) - net_state(before))
+    if delta.size == 0 or (delta > 0).mean() < 0.5:
+        fail(f"{where}: after the step, {what} is where it was before it"
+             f" ({int((delta > 0).sum())} of {delta.size} numbers moved): put its parameters "
+             "in the optimizer, and call zero_grad, backward and step once per batch",
+             "network_not_trained")
+    return delta
+
+
 def check_adam_first_step(before, after, lr: float, where: str, what: str,
                           mistake: str = "not_one_adam_step") -> None:
     """The network ``after`` is one Adam step with step size ``lr`` from ``before``, its first.
@@ -364,12 +376,7 @@ def check_adam_first_step(before, after, lr: float, where: str, what: str,
     most ``lr`` (1% slack) and the 90th percentile at least half of it. A step size ten times
     off, two steps, or no step fails; so does plain SGD, whose moves scale with the gradient.
     """
-    delta = np.abs(net_state(after) - net_state(before))
-    if delta.size == 0 or (delta > 0).mean() < 0.5:
-        fail(f"{where}: after the step, {what} is where it was before it"
-             f" ({int((delta > 0).sum())} of {delta.size} numbers moved): put its parameters "
-             "in the optimizer, and call zero_grad, backward and step once per batch",
-             "network_not_trained")
+    delta = check_network_moved(before, after, where, what)
     top, high = float(delta.max()) / lr, float(np.quantile(delta, 0.9)) / lr
     if not (top <= 1.01 and high >= 0.5):
         fail(f"{where}: the first step moved {what}'s parameters by up to {top:.3g} x lr "
